@@ -1,0 +1,296 @@
+"""Grain pipelines over a feature store: endless training batches and the fixed evaluation set.
+
+Training (``train_dataset``): the usable goals of a store are the Grain source; every element is
+one goal, re-drawn by the authors' sampler (instruction, arrival, start, noise) each time it is
+visited, from an RNG that Grain derives from (seed, element index). The iterator is deterministic
+for a seed and resumes exactly from ``get_state()`` (saved in the orbax checkpoint).
+
+Evaluation (``build_eval_set`` / ``ensure_eval_set`` / ``eval_batches``): the sampler's draws are
+made once, stored beside the store as an ``.npz`` named by the seed and a hash of the sampler
+config, and replayed: every run scores the same samples (the authors' test loader re-draws them
+per run). Batches have a fixed shape; the last is padded with ``weight = 0`` rows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import warnings
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import grain
+import numpy as np
+
+from urbannav_jax.config import SamplerConfig
+from urbannav_jax.data.batch import Batch, stack_samples
+from urbannav_jax.data.sampling import SampleSpecs, build_sample, draw_spec, draw_specs, usable_goals
+from urbannav_jax.data.store import FeatureStore, StoreError
+
+# ----------------------------------------------------------------------------- splits
+
+
+def split_trajectories(store: FeatureStore, *, val_fraction: float, seed: int,
+                       max_train_trajectories: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(train, val) trajectory indices of a store: a seeded shuffle of all its trajectories, the
+    first ``int(N * (1 - val_fraction))`` train, the rest validate (the authors shuffle the train
+    list and cut at ``int(len * 0.9)``, before their dataset drops unusable trajectories).
+
+    ``max_train_trajectories > 0`` keeps a prefix of the shuffled training part, so the smaller
+    sets of a data-scaling run are nested in the larger ones and the validation set is unchanged.
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    n = store.num_trajectories
+    perm = np.random.default_rng(seed).permutation(n).astype(np.int64)
+    n_train = int(n * (1.0 - val_fraction))
+    train, val = perm[:n_train], perm[n_train:]
+    if max_train_trajectories > 0:
+        train = train[:max_train_trajectories]
+    return train, val
+
+
+# ----------------------------------------------------------------------------- training
+
+
+class GoalSource(grain.sources.RandomAccessDataSource):
+    """The usable goals of a store (optionally of a trajectory subset); element i = goal row."""
+
+    def __init__(self, store: FeatureStore, cfg: SamplerConfig, trajectories: np.ndarray | None = None):
+        self.goals = usable_goals(store, cfg, trajectories)
+        self._where = str(store.path)
+
+    def __len__(self) -> int:
+        return int(self.goals.shape[0])
+
+    def __getitem__(self, i: int) -> np.int64:
+        return self.goals[i]
+
+    def __repr__(self) -> str:
+        return f"GoalSource({self._where!r}, goals={len(self)})"
+
+
+class SampleGoal(grain.transforms.RandomMap):
+    """goal row -> one sample dict (+ its goal index), all randomness from Grain's per-element RNG."""
+
+    def __init__(self, store: FeatureStore, cfg: SamplerConfig):
+        self.store, self.cfg = store, cfg
+
+    def random_map(self, goal_index, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        spec = draw_spec(self.store, int(goal_index), rng, self.cfg)
+        sample = build_sample(self.store, spec, rng, self.cfg)
+        sample["index"] = np.int64(goal_index)
+        return sample
+
+
+# One prefetch thread: it overlaps sampling with the train step, while more threads only fight
+# over the GIL (measured on 2 cores: 16 threads 3.2k samples/s, 1 thread 5.4k).
+DEFAULT_READ_OPTIONS = grain.ReadOptions(num_threads=1, prefetch_buffer_size=4)
+
+
+def _collate(samples: list[dict[str, np.ndarray]]) -> Batch:
+    return stack_samples(samples, index=[s["index"] for s in samples])
+
+
+def num_usable_goals(store: FeatureStore, sampler_cfg: SamplerConfig, trajectories: np.ndarray | None = None) -> int:
+    """Elements of one training epoch (all processes together)."""
+    return int(usable_goals(store, sampler_cfg, trajectories).shape[0])
+
+
+def example_batch(store: FeatureStore, sampler_cfg: SamplerConfig, batch_size: int) -> Batch:
+    """A real, deterministic, noise-free batch of the training shapes (for init and compiling)."""
+    goals = usable_goals(store, sampler_cfg)
+    if len(goals) == 0:
+        raise ValueError(f"{store.path}: no usable goals for the sampler config")
+    goals = np.resize(goals, batch_size)  # cycles when the store has fewer goals than a batch
+    specs = draw_specs(store, goals, np.random.default_rng(0), sampler_cfg)
+    return stack_samples([build_sample(store, specs[i], None, sampler_cfg) for i in range(batch_size)],
+                         index=goals)
+
+
+def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int, batch_size: int,
+                  trajectories: np.ndarray | None = None, process_index: int = 0, process_count: int = 1,
+                  num_workers: int = 0, read_options: grain.ReadOptions | None = None) -> grain.IterDataset:
+    """Endless training batches: ``Batch`` of numpy arrays with ``batch_size`` rows (this
+    process's part of the global batch ``batch_size * process_count``).
+
+    source (usable goals) -> this process's shard -> shuffle(seed) -> repeat (a new permutation
+    per epoch) -> sample (Grain's per-element RNG) -> batch(drop_remainder) -> IterDataset.
+    ``num_workers > 0`` adds Grain multiprocessing prefetch (same batches; the iterator state stays
+    checkpointable); ``read_options`` default: ``DEFAULT_READ_OPTIONS``.
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    source = GoalSource(store, sampler_cfg, trajectories)
+    if len(source) == 0:
+        raise ValueError(f"{store.path}: no usable goals for the sampler config "
+                         f"(context {sampler_cfg.context}, search [{sampler_cfg.search_lower}, "
+                         f"{sampler_cfg.search_upper}]); {store.num_goals} goals in the store")
+    ds = grain.MapDataset.source(source)[process_index::process_count]
+    if len(ds) < batch_size:
+        raise ValueError(f"{store.path}: {len(ds)} usable goals on process {process_index}, fewer than "
+                         f"one batch of {batch_size}")
+    # Each process draws its own noise: decorrelate the per-element RNG streams across processes.
+    sample_seed = int(np.random.SeedSequence([seed, process_index]).generate_state(1)[0])
+    ds = (ds.shuffle(seed=seed)
+          .repeat(None)
+          .random_map(SampleGoal(store, sampler_cfg), seed=sample_seed)
+          .batch(batch_size, drop_remainder=True, batch_fn=_collate))
+    it = ds.to_iter_dataset(read_options or DEFAULT_READ_OPTIONS)
+    if num_workers > 0:
+        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
+    return it
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+_FINGERPRINT_ARRAYS = ("traj_len", "goal_traj", "goal_t", "goal_target_offset", "goal_target_count",
+                       "target_distance")
+
+
+def store_fingerprint(store: FeatureStore) -> str:
+    """Hash of the tables the sampler's draws depend on (not the features: re-encoding keeps it)."""
+    arrays = store.manifest["arrays"]
+    return hashlib.sha256("".join(arrays[k]["sha256"] for k in _FINGERPRINT_ARRAYS).encode()).hexdigest()[:16]
+
+
+def _eval_key(cfg: SamplerConfig, samples_per_goal: int, trajectories: np.ndarray | None) -> str:
+    key = {"sampler": dataclasses.asdict(cfg), "samples_per_goal": samples_per_goal,
+           "trajectories": None if trajectories is None else hashlib.sha256(
+               np.asarray(trajectories, dtype="<i8").tobytes()).hexdigest()}
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalSet:
+    """The evaluation tuples, drawn once: specs (N,) and a per-sample noise seed (N,) int64."""
+
+    specs: SampleSpecs
+    noise_seed: np.ndarray
+    seed: int
+    key: str  # hash of the sampler config, samples_per_goal and the trajectory subset
+    fingerprint: str  # store_fingerprint of the store it was drawn from
+
+    def __len__(self) -> int:
+        return len(self.specs)
+
+
+def build_eval_set(store: FeatureStore, sampler_cfg: SamplerConfig, seed: int, samples_per_goal: int = 1,
+                   trajectories: np.ndarray | None = None) -> EvalSet:
+    """Draw ``samples_per_goal`` specs for every usable goal (store order), and their noise seeds."""
+    if samples_per_goal < 1:
+        raise ValueError(f"samples_per_goal must be >= 1, got {samples_per_goal}")
+    goals = np.repeat(usable_goals(store, sampler_cfg, trajectories), samples_per_goal)
+    rng = np.random.default_rng(seed)
+    specs = draw_specs(store, goals, rng, sampler_cfg)
+    noise_seed = rng.integers(0, np.iinfo(np.int64).max, size=len(goals), dtype=np.int64)
+    return EvalSet(specs, noise_seed, seed, _eval_key(sampler_cfg, samples_per_goal, trajectories),
+                   store_fingerprint(store))
+
+
+def eval_set_path(store_dir: str | os.PathLike, sampler_cfg: SamplerConfig, seed: int, *,
+                  samples_per_goal: int = 1, trajectories: np.ndarray | None = None) -> Path:
+    """``<store_dir>/eval_set-seed<seed>-<hash>.npz``: a changed sampler config (or subset, or
+    samples_per_goal) names a different file, so a stale set is never reused."""
+    key = _eval_key(sampler_cfg, samples_per_goal, trajectories)
+    return Path(store_dir) / f"eval_set-seed{seed}-{key}.npz"
+
+
+def save_eval_set(path: str | os.PathLike, eval_set: EvalSet) -> Path:
+    """Write atomically (temp file, then rename)."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    meta = {"seed": eval_set.seed, "key": eval_set.key, "fingerprint": eval_set.fingerprint}
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, meta=np.array(json.dumps(meta)), noise_seed=eval_set.noise_seed,
+                     **{k: getattr(eval_set.specs, k) for k in SampleSpecs._fields})
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def load_eval_set(path: str | os.PathLike) -> EvalSet:
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            specs = SampleSpecs(**{k: z[k] for k in SampleSpecs._fields})
+            noise_seed = z["noise_seed"]
+        seed, key, fingerprint = int(meta["seed"]), str(meta["key"]), str(meta["fingerprint"])
+    except (OSError, KeyError, ValueError, TypeError, zipfile.BadZipFile) as e:
+        raise StoreError(f"{path}: not a readable evaluation set: {e}") from None
+    n = len(specs.traj)
+    if any(len(a) != n for a in (*specs, noise_seed)):
+        raise StoreError(f"{path}: evaluation set arrays have different lengths")
+    return EvalSet(specs, noise_seed, seed, key, fingerprint)
+
+
+def ensure_eval_set(store: FeatureStore, store_dir: str | os.PathLike, sampler_cfg: SamplerConfig, seed: int,
+                    *, samples_per_goal: int = 1, trajectories: np.ndarray | None = None) -> EvalSet:
+    """Load the stored evaluation set for this (store, config, seed), or draw and save it.
+
+    A file whose store fingerprint no longer matches (the store was rebuilt in place) is redrawn.
+    A directory that cannot be written (a read-only dataset) gets a warning: the set is drawn
+    from the same seed every time, so it is still the same set, just not cached.
+    """
+    path = eval_set_path(store_dir, sampler_cfg, seed, samples_per_goal=samples_per_goal,
+                         trajectories=trajectories)
+    if path.is_file():
+        es = load_eval_set(path)
+        if es.fingerprint == store_fingerprint(store) and es.seed == seed:
+            return es
+    es = build_eval_set(store, sampler_cfg, seed, samples_per_goal, trajectories)
+    try:
+        save_eval_set(path, es)
+    except OSError as e:
+        warnings.warn(f"{path}: evaluation set not cached ({e})", stacklevel=2)
+    return es
+
+
+def num_eval_batches(eval_set: EvalSet, batch_size: int, process_count: int = 1) -> int:
+    """Batches ``eval_batches`` yields on each process."""
+    return -(-len(eval_set) // (batch_size * process_count))
+
+
+def eval_batches(store: FeatureStore, eval_set: EvalSet, sampler_cfg: SamplerConfig, batch_size: int, *,
+                 process_index: int = 0, process_count: int = 1) -> Iterator[Batch]:
+    """Fixed-shape batches over the evaluation set, in order; the last is padded (weight 0,
+    index -1, a copy of a real row so every value stays finite).
+
+    Input noise comes from each sample's stored seed (none if ``sampler_cfg.eval_input_noise`` is
+    False). ``batch_size`` is per process, as in ``train_dataset``: global batch k holds rows
+    ``[k * batch_size * process_count, ...)``, process p yields its p-th slice of ``batch_size``
+    rows, and every process yields the same number of batches.
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if eval_set.fingerprint != store_fingerprint(store):
+        raise StoreError(f"{store.path}: the evaluation set was drawn from a different store")
+    return _eval_batches(store, eval_set, sampler_cfg, batch_size, process_index, process_count)
+
+
+def _eval_batches(store: FeatureStore, eval_set: EvalSet, sampler_cfg: SamplerConfig, batch_size: int,
+                  process_index: int, process_count: int) -> Iterator[Batch]:
+    step = batch_size * process_count  # rows of one global batch
+    n = len(eval_set)
+
+    def sample(i: int, noise: bool) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng(int(eval_set.noise_seed[i])) if noise else None
+        return build_sample(store, eval_set.specs[i], rng, sampler_cfg)
+
+    for b in range(num_eval_batches(eval_set, batch_size, process_count)):
+        rows = b * step + process_index * batch_size + np.arange(batch_size)
+        real = rows[rows < n]
+        samples = [sample(i, sampler_cfg.eval_input_noise) for i in real]
+        if len(real) < batch_size:
+            pad = samples[-1] if samples else sample(n - 1, False)
+            samples += [pad] * (batch_size - len(real))
+        weight = (rows < n).astype(np.float32)
+        yield stack_samples(samples, index=np.where(rows < n, rows, -1), weight=weight)

@@ -1,0 +1,170 @@
+"""SPEC section 3: the authors' sampler (CASIA-IVA-Lab/UrbanNav utils/urbannav_dataset.py).
+
+Split in two so an evaluation set can be drawn once and stored:
+  * ``draw_specs`` / ``draw_spec`` hold all the sampler's randomness except the input noise:
+    which instruction of the goal, whether the sample is an arrival, and the start frame;
+  * ``build_sample`` turns a spec (plus an optional noise RNG) into arrays, deterministically.
+
+Indices are 1 Hz frames/poses: frame i of a trajectory and 1 Hz pose i are the same instant.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from urbannav_jax.config import SamplerConfig
+from urbannav_jax.data.geometry import planar_relative
+from urbannav_jax.data.store import FeatureStore
+
+
+class SampleSpec(NamedTuple):
+    """Everything random about one sample but the input noise."""
+
+    traj: int  # trajectory index in the store
+    goal_index: int  # row of the store's goal table
+    target_row: int  # row of the target table: the chosen instruction
+    start: int  # first frame s; frames s .. s+context+pred-1 are used
+    arrived: bool
+
+
+class SampleSpecs(NamedTuple):
+    """A struct of arrays of SampleSpec fields, (N,) each."""
+
+    traj: np.ndarray  # int64
+    goal_index: np.ndarray  # int64
+    target_row: np.ndarray  # int64
+    start: np.ndarray  # int64
+    arrived: np.ndarray  # bool
+
+    def __len__(self) -> int:
+        return int(self.traj.shape[0])
+
+    def __getitem__(self, i: int) -> SampleSpec:
+        return SampleSpec(int(self.traj[i]), int(self.goal_index[i]), int(self.target_row[i]),
+                          int(self.start[i]), bool(self.arrived[i]))
+
+
+def check_compatible(store: FeatureStore, cfg: SamplerConfig) -> None:
+    """The store's 1 Hz table was cut with its own pose_stride; the sampler must agree."""
+    if store.pose_stride != cfg.pose_stride:
+        raise ValueError(f"{store.path}: store pose_stride {store.pose_stride} != sampler.pose_stride "
+                         f"{cfg.pose_stride}; rebuild the store or change the config")
+
+
+def usable_trajectories(store: FeatureStore, cfg: SamplerConfig) -> np.ndarray:
+    """(N_traj,) bool: ``traj_len - context - max(search_lower, pred) >= 0`` (the authors' filter)."""
+    check_compatible(store, cfg)
+    n = np.asarray(store.traj_len)
+    return n - cfg.context - max(cfg.search_lower, cfg.pred) >= 0
+
+
+def usable_goals(store: FeatureStore, cfg: SamplerConfig,
+                 trajectories: np.ndarray | None = None) -> np.ndarray:
+    """(N,) int64 goal-table rows the sampler draws from, in store order.
+
+    The authors keep a label key ``t_g`` of a usable trajectory when
+    ``context + search_lower < t_g < traj_len``. Two more conditions guarantee that every start
+    the sampler can draw has all its poses; both hold whenever ``search_lower >= pred`` (the
+    authors' 10 >= 8), so they change nothing there: the latest window ends inside the
+    trajectory (``t_g - search_lower + pred <= traj_len``) and an arrival start is not negative
+    (``t_g >= context + pred``).
+
+    ``trajectories``: optional trajectory indices (e.g. the training part of a train/val split);
+    only goals of those trajectories are kept.
+    """
+    traj = np.asarray(store.goal_traj, dtype=np.int64)
+    t_g = np.asarray(store.goal_t, dtype=np.int64)
+    n = np.asarray(store.traj_len)[traj]
+    keep = usable_trajectories(store, cfg)[traj]
+    keep &= (cfg.context + cfg.search_lower < t_g) & (t_g < n)
+    keep &= (t_g - cfg.search_lower + cfg.pred <= n) & (t_g >= cfg.context + cfg.pred)
+    if trajectories is not None:
+        chosen = np.zeros(store.num_trajectories, dtype=bool)
+        chosen[np.asarray(trajectories, dtype=np.int64)] = True
+        keep &= chosen[traj]
+    return np.flatnonzero(keep).astype(np.int64)
+
+
+def draw_specs(store: FeatureStore, goal_indices: np.ndarray, rng: np.random.Generator,
+               cfg: SamplerConfig) -> SampleSpecs:
+    """Draw one sample spec per goal row, vectorised (SPEC 3 steps 1-3).
+
+    1. one of the goal's instructions, uniformly;
+    2. ``arrived = distance < arrived_threshold and U < arrived_prob``;
+    3. start ``s = t_g - context - pred`` if arrived, else
+       ``randint(max(t_g - search_upper, context), t_g - search_lower) - context`` (inclusive).
+    """
+    g = np.asarray(goal_indices, dtype=np.int64).reshape(-1)
+    n = g.shape[0]
+    traj = np.asarray(store.goal_traj[g], dtype=np.int64)
+    t_g = np.asarray(store.goal_t[g], dtype=np.int64)
+    first = np.asarray(store.goal_target_offset[g], dtype=np.int64)
+    count = np.asarray(store.goal_target_count[g], dtype=np.int64)
+
+    target = first + rng.integers(0, count, size=n)
+    near = np.asarray(store.target_distance[target]) < cfg.arrived_threshold
+    arrived = near & (rng.random(n) < cfg.arrived_prob)
+    lo = np.maximum(t_g - cfg.search_upper, cfg.context)
+    hi = t_g - cfg.search_lower
+    if (lo > hi).any():
+        bad = int(g[np.argmax(lo > hi)])
+        raise ValueError(f"{store.path}: goal {bad} has no start window; pass goals from usable_goals()")
+    drawn = rng.integers(lo, hi, endpoint=True, size=n)
+    start = np.where(arrived, t_g - cfg.context - cfg.pred, drawn - cfg.context)
+    return SampleSpecs(traj, g, target, start.astype(np.int64), arrived)
+
+
+def draw_spec(store: FeatureStore, goal_index: int, rng: np.random.Generator,
+              cfg: SamplerConfig) -> SampleSpec:
+    """``draw_specs`` for one goal row, with the same draws in the same order (so the same
+    result for the same RNG state); scalar code because it runs once per training sample."""
+    g = int(goal_index)
+    traj, t_g = int(store.goal_traj[g]), int(store.goal_t[g])
+    target = int(store.goal_target_offset[g]) + int(rng.integers(0, int(store.goal_target_count[g])))
+    near = bool(store.target_distance[target] < cfg.arrived_threshold)
+    arrived = bool(rng.random() < cfg.arrived_prob) and near
+    lo, hi = max(t_g - cfg.search_upper, cfg.context), t_g - cfg.search_lower
+    if lo > hi:
+        raise ValueError(f"{store.path}: goal {g} has no start window; pass goals from usable_goals()")
+    drawn = int(rng.integers(lo, hi, endpoint=True))
+    start = t_g - cfg.context - cfg.pred if arrived else drawn - cfg.context
+    return SampleSpec(traj, g, target, start, arrived)
+
+
+def build_sample(store: FeatureStore, spec: SampleSpec, noise_rng: np.random.Generator | None,
+                 cfg: SamplerConfig) -> dict[str, np.ndarray]:
+    """Arrays of one sample (SPEC 3 steps 4-5); the keys are ``batch.SAMPLE_FIELDS``.
+
+    obs (T, D_v) / future (H, D_v) float16 features of frames s..s+T-1 / s+T..s+T+H-1;
+    text (D_t,) float16; past (T, 2), waypoints (H, 2) float32 [x, z] in the frame of the current
+    pose ``pose[s+T-1]``, divided by ``max(step_scale, min_step_scale)``; ``past`` gets
+    N(0, input_noise) noise after the division when ``noise_rng`` is given; goal (2,) float32 the
+    position of ``pose[t_g]`` in the current frame, in metres; arrived, step_scale float32 scalars.
+    """
+    t, h = cfg.context, cfg.pred
+    s = spec.start
+    t_g = int(store.goal_t[spec.goal_index])
+    poses = store.poses_1hz(spec.traj)
+    if s < 0 or s + t + h > poses.shape[0] or t_g >= poses.shape[0]:
+        raise ValueError(f"{store.path}: {spec} needs 1 Hz poses up to {max(s + t + h, t_g + 1)} "
+                         f"but trajectory {spec.traj} has {poses.shape[0]}")
+
+    feats = store.frame_features(spec.traj, np.arange(s, s + t + h))
+    rows = poses[np.r_[s: s + t + h, t_g]]  # (T+H+1, 7): the window, then the goal pose
+    rel = planar_relative(rows, rows[t - 1])  # (T+H+1, 2) metres, current frame
+    scale = max(float(store.traj_step_scale[spec.traj]), cfg.min_step_scale)
+    past = rel[:t] / scale
+    if noise_rng is not None and cfg.input_noise > 0:
+        past = past + noise_rng.normal(0.0, cfg.input_noise, size=past.shape)
+    return {
+        "obs": feats[:t],
+        "future": feats[t:],
+        "text": store.text_features(int(store.target_instr[spec.target_row])),
+        "past": past.astype(np.float32),
+        "waypoints": (rel[t: t + h] / scale).astype(np.float32),
+        "arrived": np.float32(spec.arrived),
+        "goal": rel[-1].astype(np.float32),
+        "step_scale": np.float32(scale),
+    }
