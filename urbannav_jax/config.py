@@ -40,22 +40,27 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class SynthConfig:
-    """The embedded procedural benchmark (urbannav_jax.synth)."""
+    """The embedded procedural benchmark (urbannav_jax.synth); built in <= 60 s on 2 CPU cores
+    (benchmarks/bench_synth.py). Same config -> byte-identical stores."""
 
     seed: int = 0
-    train_cities: int = 8
-    walks_per_city: int = 48  # training walks per training city
-    test_seen_walks_per_city: int = 6  # new walks in the training cities
-    test_unseen_cities: int = 3
-    test_unseen_walks_per_city: int = 16
-    duration_s: int = 120  # a clip, as in the real data
+    train_cities: int = 10
+    walks_per_city: int = 48  # training walks per training city (10 x 48 = 480 trajectories)
+    test_seen_walks_per_city: int = 8  # new walks in the training cities (80 trajectories)
+    test_unseen_cities: int = 4  # new cities, drawn from their own seed stream
+    test_unseen_walks_per_city: int = 16  # 64 trajectories
+    duration_s: int = 120  # a clip, as in the real data: 600 poses at 5 Hz, 120 frames at 1 Hz
     d_v: int = 384  # visual feature width (DINOv2-S/14 size)
     d_t: int = 512  # text feature width (CLIP ViT-B/32 size)
-    landmarks_per_block: float = 2.0
-    pedestrians_per_block: float = 1.5
-    noisy_instruction_share: float = 0.15
-    feature_noise: float = 0.1
-    vo_drift: float = 0.0  # metres of random-walk drift per second of the VO-like pose noise
+    city_blocks: int = 6  # blocks per side of a city's square street grid (40-80 m street pitch)
+    landmark_spacing: float = 16.0  # mean metres between landmark centres along a block face
+    pedestrians_per_block: float = 3.0
+    goal_radius: float = 6.0  # metres: a landmark passed this close becomes a goal (label key)
+    max_instructions_per_goal: int = 3  # each goal gets 1..max distinct instructions
+    noisy_instruction_share: float = 0.15  # wrong attribute and/or filler words
+    feature_noise: float = 0.1  # std of the Gaussian noise on each visual feature (features ~unit RMS)
+    text_noise: float = 0.05  # std of the per-string noise on each text feature (~unit RMS)
+    vo_drift: float = 0.0  # std (metres) after 1 s of the random-walk pose drift; grows with sqrt(t)
     vo_noise: float = 0.02  # metres of white pose noise
 
 
@@ -86,6 +91,7 @@ class ModelConfig:
     ff_factor: int = 4
     dropout: float = 0.0
     film: bool = True  # False: the current observation enters unmodulated (Table 3 ablation)
+    film_blocks: int = 2  # residual FiLM blocks on the current CLS feature (models/layers.py FiLM)
     hallucination: bool = True  # False: no feature-hallucination head or loss (Table 3 ablation)
     pose_token: bool = False  # film/cross_attention: append the past-pose token (mlp always has it)
     num_freqs: int = 6  # polar/Fourier embedding of the past poses
@@ -130,7 +136,9 @@ class TrainConfig:
     eval_every: int = 0  # validation every N steps; 0 = only at the end
     log_every: int = 50
     checkpoint_every: int = 0  # 0 = no intermediate checkpoints
+    stop_after: int = 0  # stop at this step with a checkpoint (a time-boxed job); rerun to resume
     text_blind: bool = False  # zero the instruction features (the text-blind control)
+    controls: tuple[str, ...] = ()  # the main job also trains these controls: "text_blind"
     progress: bool = True
 
 
@@ -138,6 +146,7 @@ class TrainConfig:
 class EvalConfig:
     mode: Literal["exact", "official"] = "exact"
     batch_size: int = 256
+    official_batch_size: int = 16  # the authors' test loader: batch 16, drop_last
     samples_per_goal: int = 1  # evaluation tuples drawn per (trajectory, goal)
     baselines: tuple[str, ...] = ("constant_velocity",)
 
@@ -212,6 +221,11 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise bad
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads "1e-4" (no dot) as a string
+            try:
+                return float(value)
+            except ValueError:
+                raise bad from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise bad
         return float(value)

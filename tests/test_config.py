@@ -1,0 +1,78 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from urbannav_jax import config as config_lib
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_defaults_are_the_authors_values():
+    cfg = config_lib.Config()
+    assert (cfg.optim.lr, cfg.optim.weight_decay, cfg.train.batch_size) == (1e-4, 1e-2, 16)
+    assert (cfg.loss.w_reg, cfg.loss.w_ori, cfg.loss.w_arr, cfg.loss.w_hall) == (1.0, 5.0, 1.0, 0.1)
+    assert (cfg.sampler.context, cfg.sampler.pred, cfg.sampler.arrived_prob) == (8, 8, 0.3)
+    assert (cfg.model.attn_dim, cfg.model.num_layers, cfg.model.num_heads) == (1024, 4, 8)
+
+
+def test_yaml_then_overrides(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("model:\n  attn_dim: 64\ntrain:\n  steps: 5\n")
+    cfg = config_lib.load_config(path, ["train.steps=7", "model.decoder_dims=16,8", "optim.lr=3e-4",
+                                        "data.eval_splits=[test_unseen]"])
+    assert cfg.model.attn_dim == 64 and cfg.train.steps == 7
+    assert cfg.model.decoder_dims == (16, 8)
+    assert cfg.optim.lr == pytest.approx(3e-4) and isinstance(cfg.optim.lr, float)
+    assert cfg.data.eval_splits == ("test_unseen",)
+
+
+def test_int_is_accepted_for_float_but_not_the_reverse():
+    assert config_lib.load_config(None, ["optim.lr=1"]).optim.lr == 1.0
+    with pytest.raises(config_lib.ConfigError, match="train.steps: expected int, got 1.5"):
+        config_lib.load_config(None, ["train.steps=1.5"])
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("model.atn_dim=3", "unknown key 'model.atn_dim' \\(did you mean 'attn_dim'\\?\\)"),
+        ("modle.attn_dim=3", "unknown key 'modle' \\(did you mean 'model'\\?\\)"),
+        ("model.fusion=foo", "expected 'film' \\| 'mlp' \\| 'cross_attention'"),
+        ("model.film=maybe", "model.film: expected bool"),
+        ("train.steps", "expected key=value"),
+    ],
+)
+def test_bad_overrides_are_clear_errors(override, message):
+    with pytest.raises(config_lib.ConfigError, match=message):
+        config_lib.load_config(None, [override])
+
+
+def test_bad_file_names_the_file(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("model:\n  attn_dimm: 3\n")
+    with pytest.raises(config_lib.ConfigError, match=f"{path}: unknown key 'model.attn_dimm'"):
+        config_lib.load_config(path)
+    with pytest.raises(config_lib.ConfigError, match="does not exist"):
+        config_lib.load_config(tmp_path / "missing.yaml")
+
+
+def test_shipped_configs_load_and_round_trip(tmp_path):
+    for name in ("small.yaml", "official.yaml"):
+        cfg = config_lib.load_config(ROOT / "configs" / name)
+        dumped = tmp_path / name
+        dumped.write_text(config_lib.dump_yaml(cfg))
+        assert config_lib.load_config(dumped) == cfg
+
+
+def test_help_lists_every_key_without_importing_jax():
+    out = subprocess.run(
+        [sys.executable, "-c",
+         "import sys; from urbannav_jax.cli import train_main; train_main(['--help']); "
+         "print('HEAVY', sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'flax', 'optax')))"],
+        capture_output=True, text=True, cwd=ROOT, check=True,
+    ).stdout
+    for key, _, _ in config_lib.flat_items(config_lib.Config()):
+        assert f"  {key} " in out
+    assert "HEAVY []" in out

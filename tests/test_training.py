@@ -1,0 +1,89 @@
+"""The training program end to end on a tiny random store: run dir, determinism, resume."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from random_store import make_dataset
+from urbannav_jax import config as config_lib
+from urbannav_jax.training import loop, run_files
+
+TINY = ["model.attn_dim=16", "model.num_layers=1", "model.num_heads=2", "model.decoder_dims=16,8",
+        "train.batch_size=8", "train.log_every=2", "eval.batch_size=32", "train.progress=false",
+        "optim.lr=1e-3", "train.controls=[]"]
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("data") / "rand")
+
+
+def tiny_cfg(data_root, run_dir, *extra):
+    return config_lib.load_config(None, TINY + [f"data.root={data_root.parent}", f"data.dataset={data_root.name}",
+                                                f"train.run_dir={run_dir}", *extra])
+
+
+def test_run_directory_contents_and_results(data_root, tmp_path):
+    cfg = tiny_cfg(data_root, tmp_path, "train.steps=6", "train.eval_every=3", "train.name=a")
+    res = loop.train_and_evaluate(cfg)
+    run = tmp_path / "a"
+    assert {"config.yaml", "metrics.jsonl", "params.safetensors", "results.json"} <= {p.name for p in run.iterdir()}
+    assert config_lib.load_config(run / "config.yaml") == cfg
+    lines = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    train_lines = [l for l in lines if l["split"] == "train"]
+    assert [l["step"] for l in train_lines] == [2, 4, 6]
+    assert all(np.isfinite(l["loss"]) and l["samples_per_s"] > 0 for l in train_lines)
+    assert {"reg", "ori", "arr", "hall"} <= set(train_lines[0])
+    assert [l["step"] for l in lines if l["split"] == "val"] == [3, 6]
+    assert res["steps"] == 6 and set(res["splits"]) == {"test_seen", "test_unseen"}
+    for split in res["splits"].values():
+        assert {"AOE", "MAOE", "ADE", "MADE", "arrival_acc"} <= set(split["exact"])
+        assert split["num_samples"] > 0 and "official" in split
+    saved = json.loads((run / "results.json").read_text())
+    assert saved["params_sha256"] == run_files.params_digest(run_files.flatten_variables(
+        run_files.RunDir(run).load_variables()))
+
+
+def test_same_config_same_params_digest(data_root, tmp_path):
+    a = loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=4", "train.name=a"))
+    b = loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=4", "train.name=b"))
+    c = loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=4", "train.name=c", "train.seed=1"))
+    assert a["params_sha256"] == b["params_sha256"] != c["params_sha256"]
+    assert a["splits"]["test_unseen"]["exact"] == b["splits"]["test_unseen"]["exact"]
+
+
+def test_resume_from_checkpoint_is_bit_identical(data_root, tmp_path):
+    straight = loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=8", "train.name=straight"))
+    # Interrupt: a run of 4 steps leaves its final checkpoint at step 4 ...
+    loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=8", "train.name=resumed",
+                                     "train.checkpoint_every=4", "train.stop_after=4"))
+    # ... and the same command again continues from it.
+    resumed = loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=8", "train.name=resumed",
+                                               "train.checkpoint_every=4"))
+    assert resumed["resumed_from"] == 4
+    assert resumed["params_sha256"] == straight["params_sha256"]
+
+
+def test_text_blind_ignores_the_instruction(data_root, tmp_path):
+    cfg = tiny_cfg(data_root, tmp_path, "train.steps=2", "train.name=blind", "train.text_blind=true")
+    loop.train_and_evaluate(cfg)
+    variables = run_files.RunDir(tmp_path / "blind").load_variables()
+    from urbannav_jax.data import pipeline
+    from urbannav_jax.data.store import FeatureStore
+    store = FeatureStore.open(data_root / "test_unseen")
+    batch = pipeline.example_batch(store, cfg.sampler, 4)
+    other = batch._replace(text=np.random.default_rng(0).normal(size=batch.text.shape).astype(batch.text.dtype))
+    from urbannav_jax.training import distributed
+    predictor = loop.policy_predictor(variables, cfg, distributed.make_mesh())
+    np.testing.assert_array_equal(predictor(batch)["waypoints"], predictor(other)["waypoints"])
+    seeing = loop.policy_predictor(variables, dataclasses.replace(
+        cfg, train=dataclasses.replace(cfg.train, text_blind=False)), distributed.make_mesh())
+    assert not np.array_equal(seeing(batch)["waypoints"], seeing(other)["waypoints"])
+
+
+def test_non_finite_loss_stops_with_a_clear_message(data_root, tmp_path):
+    cfg = tiny_cfg(data_root, tmp_path, "train.steps=6", "train.name=nan", "optim.lr=1e30", "optim.grad_clip=0")
+    with pytest.raises(loop.NonFiniteLossError, match="non-finite loss at step"):
+        loop.train_and_evaluate(cfg)
