@@ -1,0 +1,18 @@
+"""The embedded procedural benchmark: seeded cities, walks routed to named landmarks, fixed
+feature projections for both modalities, written as feature stores (train, test_seen,
+test_unseen) so that ``python train.py`` needs no download.
+
+    from urbannav_jax.synth import ensure_benchmark
+    ensure_benchmark("data/urbannav_synth", SynthConfig())   # builds on first use, ~tens of s
+
+Modules: ``city`` (street grid, sidewalks, landmark taxonomy, pedestrians), ``walks`` (routing
+and human-like kinematics, DPVO-style poses), ``render`` (visibility, pinhole boxes, goal events,
+visual features), ``language`` (instructions, text encoder), ``build`` (splits and stores).
+"""
+
+from urbannav_jax.synth.build import (ENCODERS, SPLITS, Encoders, SynthTrajectory, build_benchmark,
+                                      describe_split, ensure_benchmark, generate_split, split_city,
+                                      split_trajectory)
+
+__all__ = ["ENCODERS", "SPLITS", "Encoders", "SynthTrajectory", "build_benchmark", "describe_split",
+           "ensure_benchmark", "generate_split", "split_city", "split_trajectory"]
