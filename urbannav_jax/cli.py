@@ -59,7 +59,13 @@ def tables_main(argv: list[str] | None = None) -> None:
     benchmark_tables.main(args.runs, args.out, [b for b in args.baselines.split(",") if b], args.published)
 
 
-COMMANDS = {"train": train_main, "tables": tables_main}
+def extract_main(argv: list[str] | None = None) -> None:
+    from urbannav_jax.extract import main as extract
+
+    sys.exit(extract(argv))
+
+
+COMMANDS = {"train": train_main, "tables": tables_main, "extract": extract_main}
 
 
 def main(argv: list[str] | None = None) -> None:
