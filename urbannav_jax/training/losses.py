@@ -1,0 +1,112 @@
+"""SPEC 5 losses, each a ``Batch.weight``-weighted mean over samples.
+
+Every term is first reduced per sample (mean over its own elements), then averaged over the
+batch with the sample weights, so padding rows (weight 0) contribute nothing and, with all
+weights 1, each term equals the authors' plain mean over every element (their
+``compute_loss`` in utils/urbannav_trainer.py): every sample has the same element count.
+
+Terms (names are the keys of the returned dict):
+  reg      waypoint regression: mean |p - w| ("l1", the code) or mean (p - w)^2 ("l2", the paper)
+  ori      1 - mean cos(p_f, w_f) over the horizon, cos = dot / (|p||w| + 1e-8) (the code)
+  arr      binary cross-entropy of the arrival logit
+  hall     feature hallucination vs ``Batch.future``: MSE (the code) or L1 (the paper), only
+           when the model hallucinates
+  heading  1 - mean cos(orientation_f, w_f - w_{f-1}) with w_0 the origin (the current pose),
+           only when the model has an orientation head; this project's addition (weight
+           ``w_heading``; 0 reproduces the authors' total)
+  total    the weighted sum
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from urbannav_jax.config import LossConfig
+
+COS_EPS = 1e-8
+
+
+def _weighted_mean(per_sample_B: jax.Array, weight_B: jax.Array) -> jax.Array:
+    # Padding rows are dropped by value, so even a non-finite padding row cannot leak into the
+    # sum; an all-padding batch gives 0 for every term, not NaN.
+    kept = jnp.where(weight_B > 0, per_sample_B * weight_B, 0.0)
+    return jnp.sum(kept) / jnp.maximum(jnp.sum(weight_B), 1e-12)
+
+
+def _norm(x: jax.Array) -> jax.Array:
+    """|x| over the last axis with torch's zero gradient at 0 (jnp.linalg.norm's is NaN there)."""
+    sq = jnp.sum(x * x, axis=-1)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def _mean_cos(a_BxPx2: jax.Array, b_BxPx2: jax.Array) -> jax.Array:
+    """Per-sample mean over the horizon of the code's cosine, (B,)."""
+    dot = jnp.sum(a_BxPx2 * b_BxPx2, axis=-1)
+    norms = _norm(a_BxPx2) * _norm(b_BxPx2)
+    return jnp.mean(dot / (norms + COS_EPS), axis=-1)
+
+
+def _per_sample(err: jax.Array) -> jax.Array:
+    return jnp.mean(err.reshape(err.shape[0], -1), axis=-1)
+
+
+def motion_headings(waypoints_BxPx2: jax.Array) -> jax.Array:
+    """w_f - w_{f-1} with w_0 = 0: the displacement of every future step, (B, P, 2)."""
+    previous = jnp.concatenate([jnp.zeros_like(waypoints_BxPx2[:, :1]), waypoints_BxPx2[:, :-1]], axis=1)
+    return waypoints_BxPx2 - previous
+
+
+def loss_terms(outputs: Any, batch: Any, cfg: LossConfig) -> dict[str, jax.Array]:
+    """The unweighted terms present for these outputs (float32 scalars)."""
+    if cfg.reg_form not in ("l1", "l2"):
+        raise ValueError(f"loss.reg_form: expected 'l1' or 'l2', got {cfg.reg_form!r}")
+    if cfg.hall_form not in ("mse", "l1"):
+        raise ValueError(f"loss.hall_form: expected 'mse' or 'l1', got {cfg.hall_form!r}")
+    weight = jnp.asarray(batch.weight, jnp.float32)
+    pred = outputs.waypoints.astype(jnp.float32)
+    gt = jnp.asarray(batch.waypoints, jnp.float32)
+    if pred.shape != gt.shape:
+        raise ValueError(f"Batch.waypoints: expected shape {pred.shape} (the predictions), got {gt.shape}")
+
+    diff = pred - gt
+    terms = {
+        "reg": _weighted_mean(_per_sample(jnp.abs(diff) if cfg.reg_form == "l1" else diff * diff), weight),
+        "ori": _weighted_mean(1.0 - _mean_cos(pred, gt), weight),
+        "arr": _weighted_mean(optax.sigmoid_binary_cross_entropy(
+            outputs.arrival_logit.astype(jnp.float32), jnp.asarray(batch.arrived, jnp.float32)), weight),
+    }
+    if outputs.features is not None:
+        fdiff = outputs.features.astype(jnp.float32) - jnp.asarray(batch.future, jnp.float32)
+        err = fdiff * fdiff if cfg.hall_form == "mse" else jnp.abs(fdiff)
+        terms["hall"] = _weighted_mean(_per_sample(err), weight)
+    if outputs.orientation is not None:
+        headings = motion_headings(gt)
+        terms["heading"] = _weighted_mean(1.0 - _mean_cos(outputs.orientation.astype(jnp.float32), headings), weight)
+    return terms
+
+
+def loss_weights(cfg: LossConfig) -> dict[str, float]:
+    return {"reg": cfg.w_reg, "ori": cfg.w_ori, "arr": cfg.w_arr, "hall": cfg.w_hall, "heading": cfg.w_heading}
+
+
+def compute_losses(outputs: Any, batch: Any, cfg: LossConfig,
+                   weights: Mapping[str, jax.Array | float] | None = None) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """(total, {term: value, ..., "total": total}).
+
+    ``weights`` overrides some of ``cfg``'s term weights with (possibly traced) scalars, so a
+    loss-weight sweep can ``vmap`` over them: ``weights={"ori": w_ori_K}`` under ``vmap``.
+    """
+    w = loss_weights(cfg)
+    if weights is not None:
+        unknown = set(weights) - set(w)
+        if unknown:
+            raise ValueError(f"loss weights: unknown terms {sorted(unknown)}; expected some of {sorted(w)}")
+        w.update(weights)
+    terms = loss_terms(outputs, batch, cfg)
+    total = sum(jnp.asarray(w[name], jnp.float32) * value for name, value in terms.items())
+    return total, {**terms, "total": total}
