@@ -87,3 +87,10 @@ def test_non_finite_loss_stops_with_a_clear_message(data_root, tmp_path):
     cfg = tiny_cfg(data_root, tmp_path, "train.steps=6", "train.name=nan", "optim.lr=1e30", "optim.grad_clip=0")
     with pytest.raises(loop.NonFiniteLossError, match="non-finite loss at step"):
         loop.train_and_evaluate(cfg)
+
+
+def test_resuming_under_another_config_is_a_clear_error(data_root, tmp_path):
+    loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=2", "train.name=x"))
+    from urbannav_jax.training.checkpointing import CheckpointMismatchError
+    with pytest.raises(CheckpointMismatchError, match="differs in model.attn_dim"):
+        loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=2", "train.name=x", "model.attn_dim=8"))

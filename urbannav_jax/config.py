@@ -50,7 +50,8 @@ class SynthConfig:
     test_unseen_cities: int = 4  # new cities, drawn from their own seed stream
     test_unseen_walks_per_city: int = 16  # 64 trajectories
     duration_s: int = 120  # a clip, as in the real data: 600 poses at 5 Hz, 120 frames at 1 Hz
-    d_v: int = 384  # visual feature width (DINOv2-S/14 size)
+    d_v: int = 768  # visual feature width (DINOv2-B/14 size): above the 725-d scene vector, so
+    # the fixed projection loses nothing (at 384 the text-blind control caught up on test_unseen)
     d_t: int = 512  # text feature width (CLIP ViT-B/32 size)
     city_blocks: int = 6  # blocks per side of a city's square street grid (40-80 m street pitch)
     landmark_spacing: float = 16.0  # mean metres between landmark centres along a block face

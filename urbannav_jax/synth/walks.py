@@ -1,8 +1,8 @@
 """Human-like walks through a city, routed to goal landmarks, and their DPVO-style pose rows.
 
 A walk is planned as a chain of goals. At the end of each sidewalk edge the walker picks the next
-goal among the landmarks it can see from about 15 m before the corner (preferring ones that need a
-turn), and follows the cheapest sidewalk route to it, never turning back on the spot. So every
+goal among the landmarks it can see from about 15 m before the corner (a direction first, uniformly,
+then a landmark in it), and follows the cheapest sidewalk route to it, never turning back on the spot. So every
 turn at an intersection is decided by a named landmark: a policy must read the instruction to
 know which way the path bends.
 
@@ -25,7 +25,6 @@ DENSE_STEP = 0.2  # metres between samples of the dense path
 CORNER_SIGMA = 2.5  # metres, Gaussian smoothing of the route: rounds corners into arcs
 LOOKAHEAD = 15.0  # metres before a corner from where the next goal is chosen by sight
 GOAL_ROUTE = (8.0, 130.0)  # route cost range (metres) of a goal candidate
-TURN_PREFERENCE = 3.0  # weight of a goal that needs a turn relative to one straight ahead
 
 
 @dataclass(frozen=True)
@@ -109,6 +108,22 @@ def _goal_options(city: City, a: int, b: int, viewpoint: np.ndarray) -> tuple[np
     return cost, entry, exit_, vis, first
 
 
+def _choose_goal(city: City, rng: np.random.Generator, b: int, heading: np.ndarray, pick: np.ndarray,
+                 entry: np.ndarray, exit_: np.ndarray, first: np.ndarray) -> int:
+    """A direction at corner b first (left, straight or right, uniformly among those with a
+    candidate), then a landmark in it. Balanced directions keep what the walker does at the corner
+    unpredictable from the view alone: only the instruction tells which way the goal lies."""
+    nxt = np.where(entry == b, exit_, first[entry])  # the node after b: the way taken at the corner
+    step = city.nodes[nxt] - city.nodes[b]
+    step = step / np.maximum(np.linalg.norm(step, axis=-1, keepdims=True), 1e-9)
+    cross = heading[0] * step[:, 1] - heading[1] * step[:, 0]
+    side = np.where(step @ heading > 0.7, 0, np.where(cross > 0, 1, 2))
+    sides = np.unique(side[pick])
+    chosen = sides[rng.integers(0, len(sides))]
+    candidates = np.flatnonzero(pick & (side == chosen))
+    return int(candidates[rng.integers(0, len(candidates))])
+
+
 def _plan(city: City, rng: np.random.Generator, length: float) -> tuple[np.ndarray, tuple[int, ...]]:
     """A route polyline (V, 2) of at least ``length`` metres and the goal landmarks it serves."""
     e = int(rng.integers(0, city.num_faces))  # start somewhere along a sidewalk, mid-block
@@ -128,10 +143,7 @@ def _plan(city: City, rng: np.random.Generator, length: float) -> tuple[np.ndarr
         ok[np.asarray(goals, dtype=np.int64)] = False
         pick = ok & vis if (ok & vis).any() else ok
         if pick.any():
-            out_dir = _unit(city.nodes[exit_] - city.nodes[entry])
-            turns = (out_dir @ heading) < 0.7  # leaves in another direction than it arrived
-            w = np.where(pick, np.where(turns, TURN_PREFERENCE, 1.0), 0.0)
-            g = int(rng.choice(len(w), p=w / w.sum()))
+            g = _choose_goal(city, rng, b, heading, pick, entry, exit_, first)
             goals.append(g)
             en = int(entry[g])
             # The first step obeys _costs_from's no-turning-back rule; the rest is the cheapest route.

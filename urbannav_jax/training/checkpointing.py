@@ -18,6 +18,22 @@ import orbax.checkpoint as ocp
 from urbannav_jax import config as config_lib
 
 
+# Keys that change how a run is watched or paced, not what it computes: resuming may change them.
+RESUMABLE_KEYS = {"train.progress", "train.stop_after", "train.checkpoint_every", "train.eval_every",
+                  "train.log_every", "train.controls", "eval.batch_size", "data.num_workers"}
+
+
+class CheckpointMismatchError(RuntimeError):
+    pass
+
+
+def config_changes(saved: dict, cfg: config_lib.Config) -> list[str]:
+    """Dotted keys whose value differs between a saved config dict and ``cfg``."""
+    now = {k: v for k, v, _ in config_lib.flat_items(cfg)}
+    before = {k: v for k, v, _ in config_lib.flat_items(config_lib.from_dict(saved, "checkpoint"))}
+    return sorted(k for k in now if k not in RESUMABLE_KEYS and now[k] != before.get(k))
+
+
 class Checkpointer:
     def __init__(self, directory: Path, max_to_keep: int = 2):
         self.directory = Path(directory).absolute()
@@ -37,11 +53,22 @@ class Checkpointer:
             ),
         )
 
-    def restore_latest(self, state: Any, iterator):
-        """(state, iterator) from the latest checkpoint, or the inputs unchanged if none."""
+    def restore_latest(self, state: Any, iterator, cfg: config_lib.Config):
+        """(state, iterator) from the latest checkpoint, or the inputs unchanged if none.
+
+        A checkpoint written under another config is an error, not a silent mix of two runs.
+        """
         step = self._mngr.latest_step()
         if step is None:
             return state, iterator
+        saved = self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        changed = config_changes(saved["config"], cfg)
+        if changed:
+            raise CheckpointMismatchError(
+                f"{self.directory}: the checkpoint at step {step} was written by a run with another config "
+                f"(differs in {', '.join(changed)}). Use a new train.name, or delete {self.directory.parent} "
+                "to start over."
+            )
         abstract = jax.tree.map(
             lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=getattr(a, "sharding", None)), state
         )

@@ -207,7 +207,7 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
         init_key, example
     )
     ckpt = checkpointing.Checkpointer(run.path / "checkpoints")
-    state, iterator = ckpt.restore_latest(state, iterator)
+    state, iterator = ckpt.restore_latest(state, iterator, cfg)
     start = int(jax.device_get(state.step))
 
     step_fn = jax.jit(
