@@ -5,13 +5,14 @@ import dataclasses
 import numpy as np
 import pytest
 
+from random_store import make_random_store
 from urbannav_jax.config import SamplerConfig
 from urbannav_jax.data.batch import Batch
 from urbannav_jax.data.pipeline import (GoalSource, build_eval_set, ensure_eval_set, eval_batches, eval_set_path,
                                         example_batch, load_eval_set, num_eval_batches, num_usable_goals,
                                         save_eval_set, split_trajectories, train_dataset)
 from urbannav_jax.data.sampling import build_sample, usable_goals
-from urbannav_jax.data.store import FeatureStore, StoreError, StoreWriter, Target
+from urbannav_jax.data.store import StoreError, StoreWriter, Target
 
 D_V, D_T, FRAMES = 8, 4, 80
 CFG = SamplerConfig()
@@ -19,20 +20,8 @@ CFG = SamplerConfig()
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
-    path = tmp_path_factory.mktemp("pipeline") / "train"
-    rng = np.random.default_rng(0)
-    with StoreWriter(path, d_v=D_V, d_t=D_T, encoders={"visual": "t", "text": "t"}) as w:
-        for i in range(12):
-            n = 5 * FRAMES
-            yaw = np.cumsum(rng.normal(0, 0.03, n))
-            poses = np.zeros((n, 7))
-            poses[:, 0], poses[:, 2] = np.cumsum(0.1 * np.sin(yaw)), np.cumsum(0.1 * np.cos(yaw))
-            poses[:, 4], poses[:, 6] = np.sin(yaw / 2), np.cos(yaw / 2)
-            targets = [Target(int(t), f"landmark {rng.integers(30)}", float(rng.uniform(0, 10)), (0, 0, 1, 1))
-                       for t in rng.integers(0, FRAMES, 12)]
-            w.add_trajectory(f"traj_{i:02d}", poses, rng.normal(size=(FRAMES, D_V)), targets)
-        w.finish(text_features=lambda s: rng.normal(size=(len(s), D_T)))
-    return FeatureStore.open(path)
+    return make_random_store(tmp_path_factory.mktemp("pipeline") / "train", n_traj=12, frames=FRAMES,
+                             d_v=D_V, d_t=D_T, step=0.1, first_goal=0)
 
 
 def take(it, n):

@@ -94,3 +94,29 @@ def test_resuming_under_another_config_is_a_clear_error(data_root, tmp_path):
     from urbannav_jax.training.checkpointing import CheckpointMismatchError
     with pytest.raises(CheckpointMismatchError, match="differs in model.attn_dim"):
         loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=2", "train.name=x", "model.attn_dim=8"))
+
+
+def test_data_parallel_over_eight_devices_matches_one_device(data_root, tmp_path):
+    """The same job on a mesh of 8 fake CPU devices: batch split 8 ways, gradients all-reduced."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    args = TINY + [f"data.root={data_root.parent}", f"data.dataset={data_root.name}", "train.steps=3",
+                   "data.eval_splits=[test_unseen]"]
+    script = (
+        "import sys, json, jax; from urbannav_jax import config as c; from urbannav_jax.training import loop; "
+        "cfg = c.load_config(None, sys.argv[2:] + [f'train.run_dir={sys.argv[1]}']); "
+        "r = loop.train_and_evaluate(cfg); "
+        "print(json.dumps({'devices': jax.device_count(), 'ADE': r['splits']['test_unseen']['exact']['ADE']}))"
+    )
+    out = {}
+    for n in (1, 8):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}")
+        proc = subprocess.run([sys.executable, "-c", script, str(tmp_path / f"d{n}"), *args], env=env,
+                              capture_output=True, text=True, cwd=Path(__file__).resolve().parent.parent)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        out[n] = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out[8]["devices"] == 8 and out[1]["devices"] == 1
+    assert out[8]["ADE"] == pytest.approx(out[1]["ADE"], rel=1e-3)

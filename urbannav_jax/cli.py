@@ -15,7 +15,7 @@ def _config_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=description, add_help=False,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", type=Path, default=None,
-                   help=f"YAML config (default: configs/small.yaml)")
+                   help="YAML config (default: configs/small.yaml)")
     p.add_argument("-h", "--help", action="store_true", help="list every config key with its default and exit")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted overrides, e.g. train.steps=200")
     return p

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import time
 from pathlib import Path
@@ -21,7 +20,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from urbannav_jax import config as config_lib
 from urbannav_jax import metrics as metrics_lib
 from urbannav_jax.config import Config, ModelConfig
 from urbannav_jax.data import pipeline
