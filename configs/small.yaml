@@ -28,3 +28,4 @@ train:
   controls: [text_blind]
 eval:
   batch_size: 256
+  samples_per_goal: 4  # ~1,600 test_unseen samples: enough to separate the text-blind control

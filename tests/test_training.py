@@ -120,3 +120,16 @@ def test_data_parallel_over_eight_devices_matches_one_device(data_root, tmp_path
         out[n] = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out[8]["devices"] == 8 and out[1]["devices"] == 1
     assert out[8]["ADE"] == pytest.approx(out[1]["ADE"], rel=1e-3)
+
+
+def test_tables_command_rescores_runs_on_one_evaluation_set(data_root, tmp_path):
+    from urbannav_jax.training import benchmark_tables
+    loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=2", "train.name=full"))
+    loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=2", "train.name=nofilm", "model.film=false"))
+    written = benchmark_tables.main([tmp_path / "full", tmp_path / "nofilm"], tmp_path / "tables",
+                                    ["constant_velocity"], published=False, samples_per_goal=2)
+    assert {p.name for p in written} == {f"table{i}.{e}" for i in (1, 3) for e in ("md", "csv", "tex")}
+    rows = [l.split(",")[0] for l in (tmp_path / "tables" / "table1.csv").read_text().splitlines()]
+    assert {"full", "nofilm", "constant velocity"} <= set(rows)
+    table3 = (tmp_path / "tables" / "table3.md").read_text()
+    assert "| full | ✓ | ✓ |" in table3 and "| nofilm | ✗ | ✓ |" in table3

@@ -53,10 +53,13 @@ def tables_main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, required=True, help="output directory for the tables")
     p.add_argument("--baselines", default="constant_velocity", help="comma list; '' for none")
     p.add_argument("--published", action="store_true", help="append the published numbers (SPEC 9) as reference rows")
+    p.add_argument("--samples-per-goal", type=int, default=None,
+                   help="evaluation tuples per goal for every run (default: each run's eval.samples_per_goal)")
     args = p.parse_args(argv)
     from urbannav_jax.training import benchmark_tables
 
-    benchmark_tables.main(args.runs, args.out, [b for b in args.baselines.split(",") if b], args.published)
+    benchmark_tables.main(args.runs, args.out, [b for b in args.baselines.split(",") if b], args.published,
+                          args.samples_per_goal)
 
 
 def extract_main(argv: list[str] | None = None) -> None:

@@ -18,9 +18,10 @@ import orbax.checkpoint as ocp
 from urbannav_jax import config as config_lib
 
 
-# Keys that change how a run is watched or paced, not what it computes: resuming may change them.
+# Keys that change how a run is watched, paced or scored, not what it trains: a resume may change them.
 RESUMABLE_KEYS = {"train.progress", "train.stop_after", "train.checkpoint_every", "train.eval_every",
-                  "train.log_every", "train.controls", "eval.batch_size", "data.num_workers"}
+                  "train.log_every", "train.controls", "data.num_workers", "data.eval_splits", "data.eval_seed"}
+RESUMABLE_SECTIONS = ("eval.",)
 
 
 class CheckpointMismatchError(RuntimeError):
@@ -31,7 +32,8 @@ def config_changes(saved: dict, cfg: config_lib.Config) -> list[str]:
     """Dotted keys whose value differs between a saved config dict and ``cfg``."""
     now = {k: v for k, v, _ in config_lib.flat_items(cfg)}
     before = {k: v for k, v, _ in config_lib.flat_items(config_lib.from_dict(saved, "checkpoint"))}
-    return sorted(k for k in now if k not in RESUMABLE_KEYS and now[k] != before.get(k))
+    return sorted(k for k in now if k not in RESUMABLE_KEYS and not k.startswith(RESUMABLE_SECTIONS)
+                  and now[k] != before.get(k))
 
 
 class Checkpointer:
