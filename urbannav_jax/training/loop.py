@@ -180,6 +180,27 @@ def _check_finite(records: list[dict], first_step: int) -> None:
             )
 
 
+class _TrainLog:
+    """Step metrics between log boundaries: averaged into metrics.jsonl, shown on the bar."""
+
+    def __init__(self, run: run_files.RunDir, batch_size: int, bar, start: int):
+        self.run, self.batch_size, self.bar = run, batch_size, bar
+        self.pending: list[dict] = []
+        self._t, self._step = time.perf_counter(), start
+
+    def flush(self, step: int) -> None:
+        records = [{k: float(v) for k, v in r.items()} for r in jax.device_get(self.pending)]
+        self.pending = []
+        _check_finite(records, step - len(records))
+        now = time.perf_counter()
+        rate = (step - self._step) * self.batch_size / max(now - self._t, 1e-9)
+        self._t, self._step = now, step
+        mean = {k: float(np.mean([r[k] for r in records])) for k in records[0]}
+        self.run.log({"step": step, "split": "train", **mean, "samples_per_s": rate})
+        self.bar.update(len(records))
+        self.bar.set_postfix(loss=f"{records[-1]['loss']:.3f}", samples_s=f"{rate:,.0f}")
+
+
 def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     """Train ``cfg`` into its run directory, evaluate on every eval split, return results."""
     run = run_files.RunDir.create(Path(cfg.train.run_dir) / cfg.train.name, cfg)
@@ -201,9 +222,8 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
 
     iterator = iter(train_ds)
     example = pipeline.example_batch(data.train, cfg.sampler, local_batch)
-    state = jax.jit(functools.partial(create_train_state, model_cfg=cfg.model, tx=tx), out_shardings=repl)(
-        init_key, example
-    )
+    # Eager init, then replicate: jitting init costs seconds of compile for a one-off computation.
+    state = jax.device_put(create_train_state(init_key, example, cfg.model, tx), repl)
     ckpt = checkpointing.Checkpointer(run.path / "checkpoints")
     state, iterator = ckpt.restore_latest(state, iterator, cfg)
     start = int(jax.device_get(state.step))
@@ -217,8 +237,8 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     compiled = step_fn.lower(state, distributed.to_global(example, data_sharding), step_key).compile()
 
     show = cfg.train.progress if progress is None else progress
-    bar = run_files.progress_bar(total=steps, initial=start, enabled=show, desc=cfg.train.name)
-    pending, t_last, n_last = [], time.perf_counter(), start
+    log = _TrainLog(run, cfg.train.batch_size, run_files.progress_bar(
+        total=steps, initial=start, enabled=show, desc=cfg.train.name), start)
     val_set = pipeline.build_eval_set(
         data.train, cfg.sampler, seed=cfg.data.eval_seed, trajectories=data.val_trajectories
     ) if len(data.val_trajectories) else None
@@ -227,25 +247,15 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     for step in range(start, end):
         batch = distributed.to_global(next(iterator), data_sharding)
         state, m = compiled(state, batch, step_key)
-        pending.append(m)
+        log.pending.append(m)  # device arrays: read back only at log boundaries, the loop never blocks
         done = step + 1
         if done % cfg.train.log_every == 0 or done == end:
-            records = [{k: float(v) for k, v in r.items()} for r in jax.device_get(pending)]
-            _check_finite(records, done - len(records))
-            now = time.perf_counter()
-            rate = (done - n_last) * cfg.train.batch_size / max(now - t_last, 1e-9)
-            t_last, n_last = now, done
-            last = records[-1] | {"samples_per_s": rate}
-            run.log({"step": done, "split": "train", **{k: float(np.mean([r[k] for r in records])) for k in records[0]},
-                     "samples_per_s": rate})
-            bar.update(len(records))
-            bar.set_postfix(loss=f"{last['loss']:.3f}", samples_s=f"{rate:,.0f}")
-            pending = []
+            log.flush(done)
         if val_set is not None and cfg.train.eval_every and done % cfg.train.eval_every == 0 and done < steps:
             run.log({"step": done, "split": "val", **_flat_exact(_evaluate(state, cfg, mesh, data.train, val_set))})
         if cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0 and done < steps:
             ckpt.save(done, state, iterator, cfg)
-    bar.close()
+    log.bar.close()
     ckpt.save(end, state, iterator, cfg)
     ckpt.close()
     if end < steps:
