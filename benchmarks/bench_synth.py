@@ -27,7 +27,7 @@ from urbannav_jax.config import SamplerConfig, load_config  # noqa: E402
 from urbannav_jax.data.geometry import planar_relative  # noqa: E402
 from urbannav_jax.synth import SPLITS, build_benchmark, describe_split, generate_split  # noqa: E402
 from urbannav_jax.synth.render import landmark_visibility  # noqa: E402
-from urbannav_jax.synth.walks import dpvo_poses  # noqa: E402
+from urbannav_jax.synth.walks import clip_frame_positions, dpvo_poses  # noqa: E402
 
 
 def turn_statistics(trajectories, s_cfg: SamplerConfig) -> dict[str, float]:
@@ -36,13 +36,10 @@ def turn_statistics(trajectories, s_cfg: SamplerConfig) -> dict[str, float]:
     for tr in trajectories:
         poses = dpvo_poses(tr.walk, np.random.default_rng(0), vo_noise=0.0, vo_drift=0.0)[::5]
         xz, yaw = tr.walk.frames()
-        yaw0, p0 = tr.walk.yaw[0], tr.walk.xz[0]
         for ev in tr.events:
             if ev.t_g <= t + s_cfg.search_lower:
                 continue
-            d = tr.city.landmarks.xz[ev.landmark] - p0
-            lm_pose = np.array([[d[0] * np.cos(yaw0) - d[1] * np.sin(yaw0), 0.0,
-                                 d[0] * np.sin(yaw0) + d[1] * np.cos(yaw0), 0, 0, 0, 1]])
+            lm_pose = np.concatenate([clip_frame_positions(tr.walk, tr.city.landmarks.xz[ev.landmark]), [[0.0, 0.0, 0.0, 1.0]]], axis=1)
             seen = landmark_visibility(tr.city, xz, yaw, np.array([ev.landmark]))[:, 0] > 0.5
             for start in range(max(ev.t_g - s_cfg.search_upper, t), ev.t_g - s_cfg.search_lower + 1):
                 s = start - t

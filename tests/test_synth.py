@@ -16,7 +16,7 @@ from urbannav_jax.synth import (ENCODERS, SPLITS, Encoders, build_benchmark, ens
 from urbannav_jax.synth import city as city_mod
 from urbannav_jax.synth.build import validate
 from urbannav_jax.synth.render import IMAGE_H, IMAGE_W, REACH_BEARING, egocentric
-from urbannav_jax.synth.walks import dpvo_poses
+from urbannav_jax.synth.walks import clip_frame_positions, dpvo_poses
 
 TINY = SynthConfig(train_cities=2, walks_per_city=3, test_seen_walks_per_city=2, test_unseen_cities=1,
                    test_unseen_walks_per_city=2, duration_s=90, city_blocks=4, d_v=64, d_t=48)
@@ -198,13 +198,10 @@ def test_turns_follow_the_goal_landmark(train):
     agree = turns = samples = 0
     for tr in train:
         clean = dpvo_poses(tr.walk, np.random.default_rng(0), vo_noise=0.0, vo_drift=0.0)[::5]
-        yaw0, p0 = tr.walk.yaw[0], tr.walk.xz[0]
         for ev in tr.events:
             if ev.t_g <= t + s_cfg.search_lower:
                 continue
-            d = tr.city.landmarks.xz[ev.landmark] - p0
-            lm_pose = np.array([[d[0] * np.cos(yaw0) - d[1] * np.sin(yaw0), 0.0,
-                                 d[0] * np.sin(yaw0) + d[1] * np.cos(yaw0), 0, 0, 0, 1]])
+            lm_pose = np.concatenate([clip_frame_positions(tr.walk, tr.city.landmarks.xz[ev.landmark]), [[0.0, 0.0, 0.0, 1.0]]], axis=1)
             for start in range(max(ev.t_g - s_cfg.search_upper, t), ev.t_g - s_cfg.search_lower + 1):
                 s = start - t
                 cur = clean[s + t - 1]

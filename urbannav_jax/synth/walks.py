@@ -218,6 +218,16 @@ def yaw_quaternion(yaw: np.ndarray) -> np.ndarray:
     return np.stack([z, np.sin(h), z, np.cos(h)], axis=-1)
 
 
+def clip_frame_positions(walk: Walk, xz_Nx2: np.ndarray) -> np.ndarray:
+    """(N, 3) map ground points in the walk's first camera frame (x right, y down = 0, z forward):
+    ``R0^T (p - p0)``, the frame DPVO expresses every pose in."""
+    yaw0 = walk.yaw[0]
+    d = np.asarray(xz_Nx2, dtype=np.float64).reshape(-1, 2) - walk.xz[0]
+    x = d[:, 0] * np.cos(yaw0) - d[:, 1] * np.sin(yaw0)  # onto the first right axis
+    z = d[:, 0] * np.sin(yaw0) + d[:, 1] * np.cos(yaw0)  # onto the first forward axis
+    return np.stack([x, np.zeros_like(x), z], axis=1)
+
+
 def dpvo_poses(walk: Walk, rng: np.random.Generator, *, vo_noise: float, vo_drift: float) -> np.ndarray:
     """(P, 7) rows ``x y z qx qy qz qw`` relative to the first camera pose, as DPVO writes them.
 
@@ -226,11 +236,7 @@ def dpvo_poses(walk: Walk, rng: np.random.Generator, *, vo_noise: float, vo_drif
     errors: a random walk of std ``vo_drift`` metres after one second (growing with sqrt(t)) plus
     white noise of std ``vo_noise`` metres; both are zero at the first row, which stays the origin.
     """
-    yaw0 = walk.yaw[0]
-    d = walk.xz - walk.xz[0]
-    x = d[:, 0] * np.cos(yaw0) - d[:, 1] * np.sin(yaw0)  # onto the first right axis
-    z = d[:, 0] * np.sin(yaw0) + d[:, 1] * np.cos(yaw0)  # onto the first forward axis
-    pos = np.stack([x, np.zeros_like(x), z], axis=1)
+    pos = clip_frame_positions(walk, walk.xz)
     n = len(pos)
     if vo_drift > 0:
         steps = rng.normal(0.0, vo_drift * np.sqrt(1.0 / POSE_HZ), size=(n, 3))
@@ -240,4 +246,4 @@ def dpvo_poses(walk: Walk, rng: np.random.Generator, *, vo_noise: float, vo_drif
         white = rng.normal(0.0, vo_noise, size=(n, 3))
         white[0] = 0.0
         pos = pos + white
-    return np.concatenate([pos, yaw_quaternion(walk.yaw - yaw0)], axis=1)
+    return np.concatenate([pos, yaw_quaternion(walk.yaw - walk.yaw[0])], axis=1)
