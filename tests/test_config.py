@@ -39,7 +39,7 @@ def test_int_is_accepted_for_float_but_not_the_reverse():
     [
         ("model.atn_dim=3", "unknown key 'model.atn_dim' \\(did you mean 'attn_dim'\\?\\)"),
         ("modle.attn_dim=3", "unknown key 'modle' \\(did you mean 'model'\\?\\)"),
-        ("model.fusion=foo", "expected 'film' \\| 'mlp' \\| 'cross_attention'"),
+        ("model.fusion=foo", "model.fusion: expected 'film' \\| .*'mlp' \\| 'cross_attention'"),
         ("model.film=maybe", "model.film: expected bool"),
         ("train.steps", "expected key=value"),
     ],

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -20,9 +21,23 @@ from typing import Any, Literal
 
 import yaml
 
+from urbannav_jax.errors import UserError
 
-class ConfigError(ValueError):
+
+class ConfigError(UserError, ValueError):
     """A config file or override that does not fit the schema."""
+
+
+# The controls the main job can train beside the policy, and the baselines it can score.
+Control = Literal["text_blind"]
+Baseline = Literal["constant_velocity"]
+CONTROLS: tuple[str, ...] = typing.get_args(Control)
+BASELINES: tuple[str, ...] = typing.get_args(Baseline)
+
+
+# Field metadata of a key that a resumed run may change: it changes how a run is watched, paced,
+# placed or scored, not what it trains. ``resumable_keys()`` lists them.
+_RESUMABLE = {"resumable": True}
 
 
 @dataclass(frozen=True)
@@ -30,12 +45,23 @@ class DataConfig:
     root: str = "data"  # directory that holds the feature stores
     dataset: str = "urbannav_synth"  # store name under root; "urbannav_synth" is built on demand
     train_split: str = "train"
-    eval_splits: tuple[str, ...] = ("test_seen", "test_unseen")
+    eval_splits: tuple[str, ...] = field(default=("test_seen", "test_unseen"), metadata=_RESUMABLE)
     val_fraction: float = 0.1  # authors: 90% of the shuffled train list trains, 10% validates
     val_seed: int = 0
-    eval_seed: int = 0  # seed of the fixed evaluation set stored beside each store
+    eval_seed: int = field(default=0, metadata=_RESUMABLE)  # seed of the fixed evaluation set beside each store
     max_train_trajectories: int = 0  # 0 = all; the data-scaling check trains on a prefix
-    num_workers: int = 0  # Grain multiprocessing workers (0 = main process)
+    num_workers: int = field(default=0, metadata=_RESUMABLE)  # Grain multiprocessing workers (0 = main process)
+    # Pixels of the current frame, read only by the film_image policy (urbannav_jax.data.frames):
+    # "store" = the store's frames array; "layout" = <frames_dir>/<traj_id>/<frame:04d>.jpg;
+    # "synth" = rendered from the embedded benchmark's scene; "auto" = store if it has frames,
+    # else synth for the embedded benchmark, else an error asking for data.frames_dir.
+    frames: Literal["auto", "store", "layout", "synth"] = "auto"
+    frames_dir: str = ""  # root of the official frame folders (frames=layout, or auto without store frames)
+    frame_size: int = 224  # S of the (S, S, 3) uint8 current-frame image
+    # Check each store's files against its manifest before training: first_use hashes once and
+    # records it in <store>/.verified.json (rehashing a file whose size or mtime changed);
+    # always rehashes on every run; never trusts the files.
+    verify: Literal["first_use", "always", "never"] = field(default="first_use", metadata=_RESUMABLE)
 
 
 @dataclass(frozen=True)
@@ -83,9 +109,9 @@ class SamplerConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """SPEC section 4. Feature widths come from the data, not from here."""
+    """docs/REFERENCE.md, "Architecture". Feature widths come from the data, not from here."""
 
-    fusion: Literal["film", "mlp", "cross_attention"] = "film"
+    fusion: Literal["film", "film_image", "mlp", "cross_attention"] = "film"
     attn_dim: int = 1024
     num_layers: int = 4
     num_heads: int = 8
@@ -100,6 +126,14 @@ class ModelConfig:
     decoder_dims: tuple[int, ...] = (256, 128, 64, 32)
     orientation_head: bool = True
     dtype: Literal["float32", "bfloat16"] = "float32"  # compute dtype; params stay float32
+    # fusion=film_image: the authors' FiLM CNN over the current frame's pixels (models/film_image.py)
+    image_size: int = 224  # pixels are resized to image_size x image_size (authors: 224)
+    image_channels: int = 128  # width of the stem and the FiLM residual blocks (authors: 128)
+    image_blocks: int = 8  # FiLM residual blocks (authors: 8)
+    image_widths: tuple[int, ...] = (256, 512, 1024, 1024)  # stride-2 convs after the blocks (authors)
+    # cross_attention: False feeds every layer the original text and obs, as the authors' loop
+    # does (only the last layer reaches the output); True chains the layers
+    cross_attention_chained: bool = True
 
 
 @dataclass(frozen=True)
@@ -124,32 +158,44 @@ class OptimConfig:
     b1: float = 0.9
     b2: float = 0.999
     grad_clip: float = 0.0  # global-norm clip; 0 = off (the authors do not clip)
+    # "cosine": warmup, then one cosine over the run's real steps. "authors_cosine": the authors'
+    # CosineAnnealingLR(T_max=authors_t_max) stepped once per batch, so the learning rate falls
+    # to 0 at step T_max and climbs back by 2 * T_max, periodically (no warmup).
+    schedule: Literal["cosine", "authors_cosine"] = "cosine"
+    authors_t_max: int = 100  # authors_cosine only: their T_max, the epoch count of their config
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    name: str = "urbannav"
-    run_dir: str = "runs"  # the run goes to <run_dir>/<name>
+    # Where a run lives is not its identity: a moved or renamed run directory resumes.
+    name: str = field(default="urbannav", metadata=_RESUMABLE)
+    run_dir: str = field(default="runs", metadata=_RESUMABLE)  # the run goes to <run_dir>/<name>
     seed: int = 0
     batch_size: int = 16  # global batch
     steps: int = 0  # 0 = derive from epochs
     epochs: float = 100.0
-    eval_every: int = 0  # validation every N steps; 0 = only at the end
-    log_every: int = 50
-    checkpoint_every: int = 0  # 0 = no intermediate checkpoints
-    stop_after: int = 0  # stop at this step with a checkpoint (a time-boxed job); rerun to resume
+    eval_every: int = field(default=0, metadata=_RESUMABLE)  # validation every N steps; 0 = only at the end
+    log_every: int = field(default=50, metadata=_RESUMABLE)
+    checkpoint_every: int = field(default=0, metadata=_RESUMABLE)  # 0 = no intermediate checkpoints
+    # stop at this step with a checkpoint (a time-boxed job); rerun to resume
+    stop_after: int = field(default=0, metadata=_RESUMABLE)
     text_blind: bool = False  # zero the instruction features (the text-blind control)
-    controls: tuple[str, ...] = ()  # the main job also trains these controls: "text_blind"
-    progress: bool = True
+    controls: tuple[Control, ...] = field(default=(), metadata=_RESUMABLE)  # the main job also trains these
+    progress: bool = field(default=True, metadata=_RESUMABLE)
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    mode: Literal["exact", "official"] = "exact"
-    batch_size: int = 256
-    official_batch_size: int = 16  # the authors' test loader: batch 16, drop_last
-    samples_per_goal: int = 1  # evaluation tuples drawn per (trajectory, goal)
-    baselines: tuple[str, ...] = ("constant_velocity",)
+    """How a trained model is scored; every key is resumable (scoring never changes the params)."""
+
+    # which metrics fill the tables: "exact" (per sample) or "official" (the authors' per-batch mean)
+    mode: Literal["exact", "official"] = field(default="exact", metadata=_RESUMABLE)
+    batch_size: int = field(default=256, metadata=_RESUMABLE)
+    # the authors' test loader: batch 16, drop_last
+    official_batch_size: int = field(default=16, metadata=_RESUMABLE)
+    # evaluation tuples drawn per (trajectory, goal)
+    samples_per_goal: int = field(default=1, metadata=_RESUMABLE)
+    baselines: tuple[Baseline, ...] = field(default=("constant_velocity",), metadata=_RESUMABLE)
 
 
 @dataclass(frozen=True)
@@ -186,6 +232,20 @@ def flat_items(cfg: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
         else:
             out.append((key, value, hints[name]))
     return out
+
+
+def resumable_keys(cls: type | None = None, prefix: str = "") -> frozenset[str]:
+    """Dotted keys whose field carries ``metadata={"resumable": True}``: a resumed run may change them."""
+    cls = Config if cls is None else cls
+    keys: set[str] = set()
+    hints = _hints(cls)
+    for name, f in _fields(cls).items():
+        key = f"{prefix}{name}"
+        if dataclasses.is_dataclass(hints[name]):
+            keys |= resumable_keys(hints[name], key + ".")
+        elif f.metadata.get("resumable", False):
+            keys.add(key)
+    return frozenset(keys)
 
 
 def _type_name(tp: Any) -> str:
@@ -242,7 +302,8 @@ def _suggest(name: str, options: typing.Iterable[str]) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-def _apply(cfg: Any, updates: dict[str, Any], source: str, prefix: str = "") -> Any:
+def _apply(cfg: Any, updates: dict[str, Any], source: str, prefix: str = "",
+           sources: dict[str, str] | None = None) -> Any:
     """Return ``cfg`` with a nested mapping of updates applied, validating every key."""
     if not isinstance(updates, dict):
         raise ConfigError(f"{source}: section {prefix.rstrip('.') or '<top>'} must be a mapping")
@@ -253,9 +314,11 @@ def _apply(cfg: Any, updates: dict[str, Any], source: str, prefix: str = "") -> 
             raise ConfigError(f"{source}: unknown key {key!r}{_suggest(name, fields)}")
         current = getattr(cfg, name)
         if dataclasses.is_dataclass(current):
-            changes[name] = _apply(current, value, source, key + ".")
+            changes[name] = _apply(current, value, source, key + ".", sources)
         else:
             changes[name] = _coerce(value, hints[name], f"{source}: {key}")
+            if sources is not None:
+                sources[key] = source
     return dataclasses.replace(cfg, **changes)
 
 
@@ -291,23 +354,41 @@ def _coerce_override(cfg: Config, key: str, value: Any) -> Any:
     return value
 
 
+def _read_yaml(path: Path) -> Any:
+    if not path.exists():
+        raise ConfigError(f"config file {path} does not exist")
+    if not path.is_file():
+        raise ConfigError(f"config file {path} is not a file (expected a YAML file)")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not a YAML text file (byte {e.start} is not UTF-8)") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError(f"{path}: not valid YAML{where}: {problem}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of sections (data:, model:, train:, ...), "
+                          f"got {type(data).__name__}")
+    return data
+
+
 def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = ()) -> Config:
     """Defaults, then the YAML file, then ``key=value`` overrides, each validated."""
-    cfg = Config()
+    cfg, sources = Config(), {}
     if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"config file {path} does not exist")
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{path}: not valid YAML: {e}") from None
-        cfg = _apply(cfg, data, str(path))
+        data = _read_yaml(Path(path))
+        cfg = _apply(cfg, data, str(path), sources=sources)
     for text in overrides:
         key, value = parse_override(text)
         value = _coerce_override(cfg, key, value)
-        cfg = _apply(cfg, _nest(key, value), f"override {text!r}")
-    return cfg
+        cfg = _apply(cfg, _nest(key, value), f"override {text!r}", sources=sources)
+    return validate(cfg, sources)
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -320,7 +401,150 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 
 
 def from_dict(data: dict[str, Any], source: str = "dict") -> Config:
-    return _apply(Config(), data, source)
+    sources: dict[str, str] = {}
+    return validate(_apply(Config(), data, source, sources=sources), sources)
+
+
+# ----------------------------------------------------------------------------- value checks
+#
+# Types are checked while a file or override is read; the ranges below are checked once the
+# whole config is assembled (some involve two keys), before any work starts, so a bad value
+# fails in a second, not after a build or an hour of training.
+
+
+def _positive(v) -> bool:
+    return v > 0
+
+
+def _non_negative(v) -> bool:
+    return v >= 0
+
+
+def _unit_open(v) -> bool:  # [0, 1)
+    return 0 <= v < 1
+
+
+def _unit_closed(v) -> bool:  # [0, 1]
+    return 0 <= v <= 1
+
+
+_POSITIVE, _NON_NEGATIVE = (_positive, "> 0"), (_non_negative, ">= 0")
+_UNIT_OPEN, _UNIT_CLOSED = (_unit_open, "in [0, 1)"), (_unit_closed, "in [0, 1]")
+
+# dotted key -> (check, what is expected). A key another section adds later needs no entry to
+# be type-checked; one here must exist (tests/test_bad_inputs.py checks that).
+VALUE_RULES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
+    "data.val_fraction": _UNIT_OPEN,
+    "data.max_train_trajectories": (_non_negative, ">= 0 (0 = all)"),
+    "data.num_workers": _NON_NEGATIVE,
+    "data.frame_size": _POSITIVE,
+    "synth.train_cities": _POSITIVE,
+    "synth.walks_per_city": _POSITIVE,
+    "synth.test_seen_walks_per_city": _POSITIVE,
+    "synth.test_unseen_cities": _POSITIVE,
+    "synth.test_unseen_walks_per_city": _POSITIVE,
+    "synth.duration_s": _POSITIVE,
+    "synth.d_v": _POSITIVE,
+    "synth.d_t": _POSITIVE,
+    "synth.city_blocks": _POSITIVE,
+    "synth.landmark_spacing": _POSITIVE,
+    "synth.pedestrians_per_block": _NON_NEGATIVE,
+    "synth.goal_radius": _POSITIVE,
+    "synth.max_instructions_per_goal": _POSITIVE,
+    "synth.noisy_instruction_share": _UNIT_CLOSED,
+    "synth.feature_noise": _NON_NEGATIVE,
+    "synth.text_noise": _NON_NEGATIVE,
+    "synth.vo_drift": _NON_NEGATIVE,
+    "synth.vo_noise": _NON_NEGATIVE,
+    "sampler.context": _POSITIVE,
+    "sampler.pred": _POSITIVE,
+    "sampler.pose_stride": _POSITIVE,
+    "sampler.search_lower": _POSITIVE,
+    "sampler.search_upper": _POSITIVE,
+    "sampler.arrived_threshold": _NON_NEGATIVE,
+    "sampler.arrived_prob": _UNIT_CLOSED,
+    "sampler.input_noise": _NON_NEGATIVE,
+    "sampler.min_step_scale": _POSITIVE,
+    "model.attn_dim": _POSITIVE,
+    "model.num_layers": _POSITIVE,
+    "model.num_heads": _POSITIVE,
+    "model.ff_factor": _POSITIVE,
+    "model.dropout": _UNIT_OPEN,
+    "model.film_blocks": _NON_NEGATIVE,
+    "model.num_freqs": _POSITIVE,
+    "loss.w_reg": _NON_NEGATIVE,
+    "loss.w_ori": _NON_NEGATIVE,
+    "loss.w_arr": _NON_NEGATIVE,
+    "loss.w_hall": _NON_NEGATIVE,
+    "loss.w_heading": _NON_NEGATIVE,
+    "optim.lr": _POSITIVE,
+    "optim.weight_decay": _NON_NEGATIVE,
+    "optim.warmup_steps": _NON_NEGATIVE,
+    "optim.end_lr_factor": _UNIT_CLOSED,
+    "optim.b1": _UNIT_OPEN,
+    "optim.b2": _UNIT_OPEN,
+    "optim.grad_clip": (_non_negative, ">= 0 (0 = off)"),
+    "train.batch_size": _POSITIVE,
+    "train.steps": (_non_negative, ">= 0 (0 = derive from train.epochs)"),
+    "train.epochs": _POSITIVE,
+    "train.eval_every": (_non_negative, ">= 0 (0 = only at the end)"),
+    "train.log_every": _POSITIVE,
+    "train.checkpoint_every": (_non_negative, ">= 0 (0 = none)"),
+    "train.stop_after": (_non_negative, ">= 0 (0 = run to the end)"),
+    "eval.batch_size": _POSITIVE,
+    "eval.official_batch_size": _POSITIVE,
+    "eval.samples_per_goal": _POSITIVE,
+}
+
+
+def _get(cfg: Any, key: str) -> Any:
+    for part in key.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
+    """``cfg`` if every value is in range, else a ConfigError naming the key, where it was set
+    (file or override) and what is expected."""
+    sources = sources or {}
+
+    def fail(key: str, message: str) -> typing.NoReturn:
+        where = sources.get(key)
+        raise ConfigError(f"{where}: {message}" if where else message)
+
+    for key, value, tp in flat_items(cfg):  # NaN and inf pass no range and mean nothing anywhere
+        if tp is float and not math.isfinite(value):
+            fail(key, f"{key}={value!r}: expected a finite number")
+    for key, (check, expected) in VALUE_RULES.items():
+        value = _get(cfg, key)
+        if not check(value):
+            fail(key, f"{key}={value!r}: expected {expected}")
+    for key in ("data.root", "data.dataset", "data.train_split", "train.name", "train.run_dir"):
+        if not str(_get(cfg, key)).strip():
+            fail(key, f"{key} is empty: expected a name")
+    for key in ("model.decoder_dims",):
+        dims = _get(cfg, key)
+        if any(d < 1 for d in dims):
+            fail(key, f"{key}={list(dims)!r}: expected widths > 0")
+    d, m, t, e = cfg.data, cfg.model, cfg.train, cfg.eval
+    splits = d.eval_splits
+    if any(not s.strip() for s in splits):
+        fail("data.eval_splits", f"data.eval_splits={list(splits)!r}: expected non-empty split names")
+    if len(set(splits)) != len(splits):
+        fail("data.eval_splits", f"data.eval_splits={list(splits)!r}: a split is named twice")
+    if d.train_split in splits:
+        fail("data.eval_splits", f"data.eval_splits={list(splits)!r} holds the train split "
+             f"data.train_split={d.train_split!r}: a model would be scored on its training data")
+    if m.attn_dim % m.num_heads:
+        fail("model.attn_dim" if "model.attn_dim" in sources else "model.num_heads",
+             f"model.attn_dim={m.attn_dim} is not divisible by model.num_heads={m.num_heads}")
+    if cfg.sampler.search_lower > cfg.sampler.search_upper:
+        fail("sampler.search_lower", f"sampler.search_lower={cfg.sampler.search_lower} > "
+             f"sampler.search_upper={cfg.sampler.search_upper}: expected lower <= upper")
+    for key, names in (("train.controls", t.controls), ("eval.baselines", e.baselines)):
+        if len(set(names)) != len(names):
+            fail(key, f"{key}={list(names)!r}: a name is given twice")
+    return cfg
 
 
 def dump_yaml(cfg: Config) -> str:
