@@ -6,7 +6,7 @@
     python train.py --help                            # every key with its default
 """
 
-from urbannav_jax.cli import train_main
+from urbannav_jax.cli import train_entry
 
 if __name__ == "__main__":
-    train_main()
+    train_entry()

@@ -1,4 +1,10 @@
-"""Command line: ``python train.py`` and the ``urbannav`` subcommands. Thin by design."""
+"""Command line: ``python train.py`` and the ``urbannav`` subcommands. Thin by design.
+
+Every command is a ``*_main(argv)`` that raises the project's errors; :func:`main` (and
+``train.py``) run it through :func:`urbannav_jax.errors.run_command`, so a problem with the
+user's input is one ``error: ...`` line and exit code 2 for every command alike, and
+``--debug`` (or ``URBANNAV_DEBUG=1``) shows its traceback.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +13,14 @@ import sys
 from pathlib import Path
 
 from urbannav_jax import config as config_lib
+from urbannav_jax import errors
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "small.yaml"
+RUN_CONFIG = "config.yaml"
+
+
+class RunDirError(errors.UserError):
+    """A path given as a run directory that is not one."""
 
 
 def _config_parser(prog: str, description: str) -> argparse.ArgumentParser:
@@ -17,6 +29,8 @@ def _config_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, default=None,
                    help="YAML config (default: configs/small.yaml)")
     p.add_argument("-h", "--help", action="store_true", help="list every config key with its default and exit")
+    p.add_argument(errors.DEBUG_FLAG, action="store_true",
+                   help=f"show the traceback of an input error (or set {errors.DEBUG_ENV}=1)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted overrides, e.g. train.steps=200")
     return p
 
@@ -30,11 +44,9 @@ def _load(args) -> config_lib.Config:
 
 def train_main(argv: list[str] | None = None) -> None:
     parser = _config_parser("train.py", "Train the UrbanNav policy, evaluate it and print the benchmark table.")
-    args = parser.parse_args(argv)
-    try:
-        cfg = _load(args)
-    except config_lib.ConfigError as e:
-        parser.exit(2, f"train.py: config error: {e}\n")
+    # Intermixed: overrides may stand on both sides of --config (train.py a=1 --config f.yaml b=2).
+    args = parser.parse_intermixed_args(argv)
+    cfg = _load(args)
     if args.help:
         parser.print_help()
         print(f"\nconfig keys (defaults from {args.config or 'configs/small.yaml'}):")
@@ -45,6 +57,19 @@ def train_main(argv: list[str] | None = None) -> None:
     experiment.run_main_job(cfg)
 
 
+def run_dirs(paths: list[Path]) -> list[Path]:
+    """The paths, each checked to be a run directory (a folder holding the resolved config.yaml)."""
+    for path in paths:
+        if not path.exists():
+            raise RunDirError(f"{path}: no such run directory")
+        if not path.is_dir():
+            raise RunDirError(f"{path}: not a directory (expected a run directory <run_dir>/<name>)")
+        if not (path / RUN_CONFIG).is_file():
+            raise RunDirError(f"{path}: not a run directory ({RUN_CONFIG} missing; the run never started "
+                              "or this is its parent folder)")
+    return paths
+
+
 def tables_main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="urbannav tables",
                                 description="Evaluate run directories on test-seen/test-unseen and write "
@@ -52,31 +77,72 @@ def tables_main(argv: list[str] | None = None) -> None:
     p.add_argument("runs", nargs="+", type=Path, help="run directories (each with config.yaml and params)")
     p.add_argument("--out", type=Path, required=True, help="output directory for the tables")
     p.add_argument("--baselines", default="constant_velocity", help="comma list; '' for none")
-    p.add_argument("--published", action="store_true", help="append the published numbers (SPEC 9) as reference rows")
+    p.add_argument("--published", action="store_true",
+                   help="append the published numbers as reference rows; our rows then use the official mode")
+    p.add_argument("--mode", choices=("exact", "official"), default=None,
+                   help="metrics that fill the tables (default: official with --published, else eval.mode)")
     p.add_argument("--samples-per-goal", type=int, default=None,
                    help="evaluation tuples per goal for every run (default: each run's eval.samples_per_goal)")
     args = p.parse_args(argv)
-    from urbannav_jax.training import benchmark_tables
+    baselines = [b for b in args.baselines.split(",") if b]
+    for b in baselines:
+        if b not in config_lib.BASELINES:
+            raise config_lib.ConfigError(f"--baselines: unknown baseline {b!r} (known: {list(config_lib.BASELINES)})")
+    from urbannav_jax.evaluation import rescore
 
-    benchmark_tables.main(args.runs, args.out, [b for b in args.baselines.split(",") if b], args.published,
-                          args.samples_per_goal)
+    rescore.main(run_dirs(args.runs), args.out, baselines, args.published, args.samples_per_goal, args.mode)
 
 
-def extract_main(argv: list[str] | None = None) -> None:
+def extract_main(argv: list[str] | None = None) -> int:
     from urbannav_jax.extract import main as extract
 
-    sys.exit(extract(argv))
+    return extract(argv)
 
 
-COMMANDS = {"train": train_main, "tables": tables_main, "extract": extract_main}
+def verify_main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="urbannav verify",
+                                description="Check feature stores: every array's SHA-256 against the manifest, "
+                                            "the index tables, and NaN/inf in features and poses.")
+    p.add_argument("stores", nargs="+", type=Path, help="feature store directories (each with manifest.json)")
+    p.add_argument("--mode", choices=("always", "first_use"), default="always",
+                   help="always (default): rehash every file; first_use: rehash only files changed "
+                        "since the last recorded verification")
+    args = p.parse_args(argv)
+    from urbannav_jax.data.store import FeatureStore
+
+    for path in args.stores:
+        store = FeatureStore.open(path)
+        report = store.check_integrity(args.mode)
+        print(f"{path}: ok ({report})")
+
+
+def summary_main(argv: list[str] | None = None) -> None:
+    from urbannav_jax.models.summary import main as summary
+
+    summary(argv)
+
+
+def import_torch_main(argv: list[str] | None = None) -> None:
+    from urbannav_jax.interop.torch_import import main as import_torch
+
+    import_torch(argv)
+
+
+COMMANDS = {"train": train_main, "tables": tables_main, "extract": extract_main, "verify": verify_main,
+            "summary": summary_main, "import-torch": import_torch_main}
 
 
 def main(argv: list[str] | None = None) -> None:
-    argv = sys.argv[1:] if argv is None else argv
+    argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] not in COMMANDS:
-        print("usage: urbannav {" + ",".join(COMMANDS) + "} ...", file=sys.stderr)
+        print("usage: urbannav {" + ",".join(COMMANDS) + "} ... [--debug]", file=sys.stderr)
         sys.exit(2)
-    COMMANDS[argv[0]](argv[1:])
+    errors.run_command(COMMANDS[argv[0]], argv[1:])
+
+
+def train_entry() -> None:
+    """``python train.py``: the train command under the same error layer as ``urbannav``."""
+    errors.run_command(train_main, sys.argv[1:])
 
 
 if __name__ == "__main__":

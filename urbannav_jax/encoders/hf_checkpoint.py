@@ -16,12 +16,14 @@ from typing import Any
 import numpy as np
 from safetensors import safe_open
 
+from urbannav_jax.errors import UserError
+
 CONFIG_FILE = "config.json"
 SINGLE_FILE = "model.safetensors"
 INDEX_FILE = "model.safetensors.index.json"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A checkpoint directory that lacks a file, a config field or a weight, or holds another model."""
 
 
@@ -59,6 +61,15 @@ def config_error(directory: Path, field: str, expected: str, got: Any) -> Checkp
     return CheckpointError(f"{directory / CONFIG_FILE}: field {field!r} must be {expected}, got {got!r}")
 
 
+def _open_safetensors(file: Path):
+    """``safe_open`` whose failure names the file (safetensors says only "header too large")."""
+    try:
+        return safe_open(file, framework="np")
+    except Exception as e:
+        raise CheckpointError(f"{file}: not a readable safetensors file ({e}): expected the "
+                              "model.safetensors that save_pretrained writes; download it again") from None
+
+
 class SafetensorsWeights:
     """Lazy name -> tensor access over the safetensors files of one checkpoint directory.
 
@@ -78,6 +89,8 @@ class SafetensorsWeights:
                 weight_map = json.loads(index.read_text())["weight_map"]
             except (json.JSONDecodeError, KeyError, TypeError) as e:
                 raise CheckpointError(f"{index}: expected JSON with a 'weight_map' object ({e})") from None
+            if not isinstance(weight_map, dict) or not all(isinstance(v, str) for v in weight_map.values()):
+                raise CheckpointError(f"{index}: 'weight_map' must map tensor names to shard file names")
             file_of = {name: directory / shard for name, shard in weight_map.items()}
             for shard in sorted(set(file_of.values())):
                 if not shard.is_file():
@@ -91,7 +104,7 @@ class SafetensorsWeights:
             raise CheckpointError(f"{directory}: no {SINGLE_FILE}, {INDEX_FILE} or other *.safetensors file{hint}")
         file_of: dict[str, Path] = {}
         for file in files:
-            with safe_open(file, framework="np") as f:
+            with _open_safetensors(file) as f:
                 for name in f.keys():
                     if name in file_of:
                         raise CheckpointError(
@@ -117,8 +130,12 @@ class SafetensorsWeights:
         file = self._file_of.get(name)
         if file is None:
             raise CheckpointError(f"{self.directory}: weight {name!r} not found in {', '.join(self.files)}")
-        with safe_open(file, framework="np") as f:
-            array = f.get_tensor(name)
+        with _open_safetensors(file) as f:
+            try:
+                array = f.get_tensor(name)
+            except Exception as e:  # a file cut short after its header
+                raise CheckpointError(f"{file}: weight {name!r} cannot be read ({e}): the file is "
+                                      "truncated or damaged; download it again") from None
         if shape is not None and tuple(array.shape) != tuple(shape):
             raise CheckpointError(
                 f"{file}: weight {name!r} has shape {tuple(array.shape)}, expected {tuple(shape)} from {CONFIG_FILE}"

@@ -43,6 +43,8 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
+from urbannav_jax.errors import UserError
+
 TRAJ_DATA = "traj_data.txt"
 LABELS = "label.json"
 POSE_COLUMNS = ("t", "x", "y", "z", "qx", "qy", "qz", "qw")
@@ -111,7 +113,7 @@ class Problem:
                 "file": self.file, "where": self.where, "message": self.message}
 
 
-class LayoutError(ValueError):
+class LayoutError(UserError, ValueError):
     """A trajectory that does not follow the official layout; ``problem`` says where."""
 
     def __init__(self, problem: Problem, root: str | os.PathLike[str] | None = None):

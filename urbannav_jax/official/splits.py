@@ -17,12 +17,13 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Literal
 
+from urbannav_jax.errors import UserError
 from urbannav_jax.official.layout import is_valid_traj_id
 
 _PICKLE_PROTO_OPCODE = 0x80  # every pickle of protocol >= 2 starts with PROTO
 
 
-class SplitFileError(ValueError):
+class SplitFileError(UserError, ValueError):
     """A split file that is not a list of trajectory ids."""
 
 

@@ -305,4 +305,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from urbannav_jax.errors import run_command
+
+    run_command(main)

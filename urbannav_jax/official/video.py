@@ -46,6 +46,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from urbannav_jax.errors import UserError
 from urbannav_jax.official.layout import frame_name, is_valid_traj_id
 
 # Container frame counts can be estimates (from duration x fps); a shortfall beyond this many
@@ -54,7 +55,7 @@ _TRUNCATION_TOLERANCE_FRAMES = 2
 _TRUNCATION_TOLERANCE_SHARE = 0.005
 
 
-class VideoError(RuntimeError):
+class VideoError(UserError, RuntimeError):
     """A video that cannot be split; the message names the file."""
 
 
@@ -264,4 +265,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from urbannav_jax.errors import run_command
+
+    run_command(main)
