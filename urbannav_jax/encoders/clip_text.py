@@ -117,7 +117,7 @@ class CLIPTextTower(nn.Module):
             raise ValueError(f"sequence length {length} exceeds max_position_embeddings {s.max_positions}")
         x = nn.Embed(s.vocab_size, s.hidden_size, dtype=self.dtype, name="token_embedding")(input_ids_BxL)
         pos_PxD = self.param("position_embedding", nn.initializers.zeros, (s.max_positions, s.hidden_size))
-        x = x + pos_PxD[:length].astype(x.dtype)
+        x = x + pos_PxD[None, :length].astype(x.dtype)
         for i in range(s.num_layers):
             x = CLIPEncoderLayer(s, self.dtype, name=f"layer_{i}")(x)
         x = layer_norm(s.layer_norm_eps, self.dtype, "final_layer_norm")(x)

@@ -180,12 +180,12 @@ class DinoV2Layer(nn.Module):
         s, d = self.spec, self.spec.hidden_size
         h = layer_norm(s.layer_norm_eps, self.dtype, "norm1")(x_BxTxD)
         h = SelfAttention(s.num_heads, qkv_bias=s.qkv_bias, dtype=self.dtype, name="attention")(h)
-        x = x_BxTxD + h * self.param("layer_scale1", nn.initializers.ones, (d,)).astype(h.dtype)
+        x = x_BxTxD + h * self.param("layer_scale1", nn.initializers.ones, (d,)).astype(h.dtype)[None, None, :]
         h = layer_norm(s.layer_norm_eps, self.dtype, "norm2")(x)
         mlp = SwiGLU(s.mlp_hidden, self.dtype, name="mlp") if s.use_swiglu else MLP(
             s.mlp_hidden, s.hidden_act, self.dtype, name="mlp")
         h = mlp(h)
-        return x + h * self.param("layer_scale2", nn.initializers.ones, (d,)).astype(h.dtype)
+        return x + h * self.param("layer_scale2", nn.initializers.ones, (d,)).astype(h.dtype)[None, None, :]
 
 
 class DinoV2(nn.Module):

@@ -77,7 +77,9 @@ class ImagePreprocess:
     def normalize(self, frames_u8: jax.Array) -> jax.Array:
         """uint8 (..., 3) -> float32 ``(x / 255 - mean) / std`` (ToTensor then Normalize)."""
         x = frames_u8.astype(jnp.float32) / 255.0
-        return (x - jnp.asarray(self.mean, jnp.float32)) / jnp.asarray(self.std, jnp.float32)
+        # Explicit broadcast over the leading axes (the suite runs with rank promotion as an error).
+        shape = (1,) * (x.ndim - 1) + (3,)
+        return (x - jnp.asarray(self.mean, jnp.float32).reshape(shape)) / jnp.asarray(self.std, jnp.float32).reshape(shape)
 
 
 def check_frames(frames: np.ndarray) -> np.ndarray:
