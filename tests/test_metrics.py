@@ -234,12 +234,47 @@ def test_bad_input_raises_clear_errors(kwargs, match):
         trajectory_metrics(**kwargs)
 
 
-def test_nan_prediction_propagates_in_exact_mode():
-    gt = np.ones((2, 2, 2))
+def test_nan_prediction_is_an_error_in_exact_mode_or_dropped_and_counted():
+    gt = np.ones((3, 2, 2))
     pred = gt.copy()
     pred[0, 0, 0] = np.nan
-    m = trajectory_metrics(pred, gt)
-    assert math.isnan(m["AOE"]) and math.isnan(m["ADE"]) and m["distance_2"] == 0.0
+    pred[2, 1, 1] = np.inf
+    with pytest.raises(ValueError, match=r"NaN/inf in 2 of 3 sample\(s\) \(first rows \[0, 2\]\)"):
+        trajectory_metrics(pred, gt)
+    m = trajectory_metrics(pred, gt, nonfinite="drop")
+    assert m["nonfinite_dropped"] == 2 and m["AOE"] == 0.0 and m["ADE"] == 0.0
+    clean = trajectory_metrics(gt, gt)
+    assert "nonfinite_dropped" not in clean  # the key is there only when asked to drop
+
+
+def test_nan_logit_is_never_a_correct_arrival():
+    gt = np.ones((2, 2, 2))
+    labels = np.array([0, 0])
+    with pytest.raises(ValueError, match="1 of 2"):
+        trajectory_metrics(gt, gt, np.array([np.nan, -1.0]), labels)
+    m = trajectory_metrics(gt, gt, np.array([np.nan, -1.0]), labels, nonfinite="drop")
+    assert m["arrival_acc"] == 1.0 and m["nonfinite_dropped"] == 1
+    # official mode keeps the row (its quirk) but a NaN logit still scores as wrong
+    o = trajectory_metrics(gt, gt, np.array([np.nan, -1.0]), labels, mode="official", batch_size=2)
+    assert o["arrival_acc"] == 0.5
+
+
+def test_official_mode_counts_the_nan_batches_it_drops():
+    gt = np.ones((4, 2, 2))
+    pred = gt.copy()
+    pred[1, 0, 0] = np.nan  # batch 0 of 2
+    m = trajectory_metrics(pred, gt, mode="official", batch_size=2)
+    assert m["nan_batches_dropped"] == 1 and m["ADE"] == pytest.approx(0.0, abs=1e-6)
+    assert trajectory_metrics(gt, gt, mode="official", batch_size=2)["nan_batches_dropped"] == 0
+
+
+@pytest.mark.parametrize("which", ["pred", "gt", "logits"])
+def test_complex_input_is_refused(which):
+    gt = np.ones((2, 2, 2))
+    args = {"pred": gt.copy(), "gt": gt.copy(), "logits": np.zeros(2)}
+    args[which] = args[which].astype(np.complex128)
+    with pytest.raises(ValueError, match="expected (a )?real"):
+        trajectory_metrics(args["pred"], args["gt"], args["logits"], np.zeros(2))
 
 
 def test_metrics_imports_numpy_only():

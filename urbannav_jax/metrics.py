@@ -22,6 +22,12 @@ Two evaluator modes:
     turns that batch's angle metrics and WF NaN, and nanmean drops the batch for those keys.
     A zero vector has cosine 0, so it scores 90 degrees, even when both are zero.
 
+Non-finite predictions: exact mode refuses NaN/inf waypoints or a NaN arrival logit with an
+error that says how many rows (``nonfinite="drop"`` drops them and reports ``nonfinite_dropped``);
+official mode keeps the authors' behaviour, a NaN batch that ``nanmean`` drops, and reports how
+many batches it dropped as ``nan_batches_dropped``. A NaN logit never counts as a correct arrival
+(torch would count it right against label 0). Complex input is refused.
+
 Keys: AOE, MAOE (degrees), ADE, MADE, frechet (units of the inputs: steps for the model's
 waypoints, metres after :func:`to_metres`), arrival_acc, WF, angle_1..angle_H, distance_1..distance_H.
 ``frechet`` is not in the authors' code: it is the true discrete Frechet distance the paper names
@@ -38,10 +44,17 @@ from typing import Literal
 import numpy as np
 
 Mode = Literal["exact", "official"]
+NonFinite = Literal["raise", "drop", "batch"]
+NONFINITE_DROPPED = "nonfinite_dropped"  # result key: samples dropped for NaN/inf predictions
+NAN_BATCHES_DROPPED = "nan_batches_dropped"  # official result key: batches nanmean dropped
 _TORCH_COS_EPS = 1e-8  # torch.nn.functional.cosine_similarity's default eps
 
 
 # ----------------------------------------------------------------------------- validation
+
+
+def _is_real(a: np.ndarray) -> bool:
+    return np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)
 
 
 def _check_waypoints(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -49,7 +62,7 @@ def _check_waypoints(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.n
     for name, a in (("pred", pred), ("gt", gt)):
         if a.ndim != 3 or a.shape[-1] != 2:
             raise ValueError(f"metrics: {name} has shape {a.shape}, expected (N, H, 2)")
-        if not np.issubdtype(a.dtype, np.number):
+        if not _is_real(a):  # complex would pass np.number and give angles of nothing
             raise ValueError(f"metrics: {name} has dtype {a.dtype}, expected a real number type")
     if pred.shape != gt.shape:
         raise ValueError(f"metrics: pred shape {pred.shape} != gt shape {gt.shape}")
@@ -76,6 +89,8 @@ def _check_per_sample(name: str, a: np.ndarray | None, n: int) -> np.ndarray | N
         a = a[:, 0]
     if a.shape != (n,):
         raise ValueError(f"metrics: {name} has shape {a.shape}, expected ({n},) (one per sample)")
+    if not (_is_real(a) or a.dtype == np.bool_):
+        raise ValueError(f"metrics: {name} has dtype {a.dtype}, expected real numbers")
     return a
 
 
@@ -159,6 +174,8 @@ def to_metres(waypoints_steps: np.ndarray, step_scale: np.ndarray) -> np.ndarray
         raise ValueError(f"to_metres: waypoints_steps has shape {w.shape}, expected (N, H, 2)")
     if s.shape != (w.shape[0],):
         raise ValueError(f"to_metres: step_scale has shape {s.shape}, expected ({w.shape[0]},)")
+    if not (_is_real(w) and _is_real(s)):
+        raise ValueError(f"to_metres: expected real numbers, got dtypes {w.dtype} and {s.dtype}")
     if not (np.isfinite(s).all() and (s > 0).all()):
         raise ValueError("to_metres: step_scale must be finite and > 0 (metres per step)")
     return w * s[:, None, None]
@@ -211,6 +228,7 @@ def trajectory_metrics(
     mode: Mode = "exact",
     batch_size: int | None = None,
     weights: np.ndarray | None = None,
+    nonfinite: NonFinite | None = None,
 ) -> dict[str, float]:
     """SPEC 6 metrics of predicted vs. ground-truth waypoints (see the module docstring).
 
@@ -222,7 +240,20 @@ def trajectory_metrics(
       batch_size: the official mode's batch (required there, ignored by exact mode).
       weights: ``(N,)`` per-sample weights >= 0 (0 = padding). Exact mode takes a weighted mean;
         official mode accepts only {0, 1} and drops the zero rows before batching.
+      nonfinite: what a sample whose predicted waypoints hold NaN/inf, or whose arrival logit is
+        NaN, does. ``"raise"`` (exact mode's default): a ValueError saying how many rows.
+        ``"drop"``: drop those samples and count them under ``nonfinite_dropped``. ``"batch"``
+        (official mode's default, the authors' quirk): keep them; their batch's metrics turn NaN
+        and ``nanmean`` drops the batch, counted under ``nan_batches_dropped``. A NaN logit is
+        never counted as a correct arrival prediction.
     """
+    if mode not in ("exact", "official"):
+        raise ValueError(f"metrics: mode={mode!r}, expected 'exact' or 'official'")
+    if nonfinite is None:
+        nonfinite = "raise" if mode == "exact" else "batch"
+    if nonfinite not in ("raise", "drop", "batch") or (nonfinite == "batch" and mode == "exact"):
+        raise ValueError(f"metrics: nonfinite={nonfinite!r}, expected 'raise' or 'drop'"
+                         + (" or (official mode) 'batch'" if mode == "official" else ""))
     pred, gt = _check_waypoints(pred, gt)
     n = pred.shape[0]
     logits = _check_per_sample("arrival_logits", arrival_logits, n)
@@ -237,6 +268,19 @@ def trajectory_metrics(
 
     # Zero-weight rows are padding: drop them before anything looks at their values.
     keep = w > 0
+    bad = keep & ~np.isfinite(pred).all(axis=(1, 2))
+    if logits is not None:
+        bad |= keep & np.isnan(logits.astype(np.float64))
+    dropped = int(bad.sum())
+    if dropped and nonfinite == "raise":
+        rows = np.flatnonzero(bad)
+        raise ValueError(
+            f"metrics: predictions hold NaN/inf in {dropped} of {int(keep.sum())} sample(s) (first rows "
+            f"{rows[:5].tolist()}); the model diverged? pass nonfinite='drop' to drop and count them")
+    if nonfinite == "drop":
+        if dropped == int(keep.sum()):
+            raise ValueError(f"metrics: every one of the {dropped} sample(s) has NaN/inf predictions")
+        keep &= ~bad
     pred, gt, w = pred[keep], gt[keep], w[keep]
     correct = None
     if logits is not None:
@@ -246,12 +290,14 @@ def trajectory_metrics(
     if mode == "exact":
         angle, dist = per_sample(pred, gt, "exact")
         if logits is not None:  # sigmoid(l) >= 0.5 <=> l >= 0, without the rounding
-            correct = ((logits >= 0) == labels).astype(np.float64)
+            correct = (((logits >= 0) == labels) & ~np.isnan(logits.astype(np.float64))).astype(np.float64)
         summary = _summarise(angle, dist, discrete_frechet(pred, gt), correct, w / w.sum())
-        return {k: float(v) for k, v in summary.items()}
-    if mode == "official":
-        return _official(pred, gt, logits, labels, w, batch_size)
-    raise ValueError(f"metrics: mode={mode!r}, expected 'exact' or 'official'")
+        out = {k: float(v) for k, v in summary.items()}
+    else:
+        out = _official(pred, gt, logits, labels, w, batch_size)
+    if nonfinite == "drop":
+        out[NONFINITE_DROPPED] = float(dropped)
+    return out
 
 
 def _official(
@@ -279,7 +325,8 @@ def _official(
     if logits is not None:
         with np.errstate(over="ignore"):  # exp overflow -> sigmoid 0, as in torch
             prob = 1 / (1 + np.exp(-logits[:m].astype(np.float32)))
-        correct = ((prob >= 0.5) == labels[:m]).astype(np.float32).reshape(n_batches, batch_size)
+        hit = ((prob >= 0.5) == labels[:m]) & ~np.isnan(prob)  # torch would count NaN vs label 0
+        correct = hit.astype(np.float32).reshape(n_batches, batch_size)
     h = angle.shape[-1]
     summary = _summarise(
         angle.reshape(n_batches, batch_size, h),
@@ -288,4 +335,10 @@ def _official(
         correct,
         np.full((n_batches, batch_size), 1 / batch_size, np.float32),
     )
-    return {k: _nanmean_over_batches(v) for k, v in summary.items()}
+    out = {k: _nanmean_over_batches(v) for k, v in summary.items()}
+    nan_batch = np.zeros(n_batches, dtype=bool)
+    for k, v in summary.items():
+        if k != "arrival_acc" or correct is not None:  # arrival_acc is NaN by design without logits
+            nan_batch |= np.isnan(v)
+    out[NAN_BATCHES_DROPPED] = float(nan_batch.sum())
+    return out
