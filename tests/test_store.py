@@ -260,3 +260,111 @@ def test_open_splits(tmp_path):
     write_small(tmp_path / "test_seen")
     stores = open_splits(tmp_path, ["train", "test_seen"])
     assert set(stores) == {"train", "test_seen"} and stores["train"].num_goals == 4
+
+
+# ----------------------------------------------------------------------------- integrity records
+
+
+def _rewrite_in_place(f, offset: int, data: bytes) -> None:
+    """Overwrite bytes without changing the size, as a careless copy or a bad disk would."""
+    with open(f, "r+b") as fh:
+        fh.seek(offset)
+        fh.write(data)
+
+
+def test_first_use_hashes_once_then_only_changed_files(small):
+    st, _ = small
+    first = st.check_integrity("first_use")
+    assert first.hashed_files == len(st.manifest["arrays"]) and first.unchanged_files == 0
+    record = json.loads((st.path / store_mod.VERIFIED).read_text())["files"]
+    assert set(record) == {m["file"] for m in st.manifest["arrays"].values()}
+    again = FeatureStore.open(st.path).check_integrity("first_use")
+    assert again.hashed_files == 0 and again.unchanged_files == first.hashed_files
+    assert st.check_integrity("always").hashed_files == first.hashed_files
+    assert st.check_integrity("never").hashed_files == 0
+
+
+def test_store_overwritten_in_place_fails_first_use_after_a_clean_record(small):
+    st, _ = small
+    st.check_integrity("first_use")
+    f = st.path / "visual.bin"
+    _rewrite_in_place(f, 0, np.full(D_V, 7, np.float16).tobytes())  # same size, other bytes
+    with pytest.raises(StoreError, match=r"visual\.bin: SHA-256 mismatch for array 'visual'.*overwritten in place"):
+        FeatureStore.open(st.path).check_integrity("first_use")
+    with pytest.raises(StoreError, match="SHA-256 mismatch"):
+        st.verify()
+
+
+def _nan_in_place(st, name: str, row: int, value=np.nan) -> None:
+    """Write a non-finite value into an array and re-sign the manifest: a foreign writer's store."""
+    meta = st.manifest["arrays"][name]
+    f = st.path / meta["file"]
+    a = np.fromfile(f, dtype=np.dtype(meta["dtype"]).newbyteorder("<")).reshape(meta["shape"])
+    a[row, 0] = value
+    a.tofile(f)
+    import hashlib
+
+    manifest = json.loads((st.path / store_mod.MANIFEST).read_text())
+    manifest["arrays"][name]["sha256"] = hashlib.sha256(f.read_bytes()).hexdigest()
+    (st.path / store_mod.MANIFEST).write_text(json.dumps(manifest))
+
+
+@pytest.mark.parametrize("name, row, value, where", [
+    ("visual", 31, np.nan, r"row 31 \(trajectory 'nan' frame 1\) holds NaN or inf"),
+    ("text", 1, np.inf, r"row 1 \(instruction 1 \('go to the tree'\)\) holds NaN or inf"),
+    ("poses", 3, np.inf, r"row 3 \(trajectory 'straight' 5 Hz pose row 3\) holds inf"),
+    ("poses", 150 + 5 * 24, np.nan, r"row 270 \(trajectory 'nan' 5 Hz pose row 120\) holds inf, or NaN before"),
+])
+def test_non_finite_values_name_array_trajectory_and_row(small, name, row, value, where):
+    st, _ = small
+    _nan_in_place(st, name, row, value)
+    with pytest.raises(StoreError, match=f"array '{name}' {where}"):
+        FeatureStore.open(st.path).check_integrity("first_use")
+
+
+def test_nan_after_a_trajectorys_end_is_normal(small):
+    st, _ = small
+    _nan_in_place(st, "poses", 150 + 5 * 30, np.nan)  # after the first NaN at 1 Hz row 25
+    FeatureStore.open(st.path).check_integrity("always")
+
+
+def test_writer_refuses_inf_poses(tmp_path):
+    p = walk(10)
+    p[12, 1] = np.inf
+    with StoreWriter(tmp_path / "s", d_v=D_V, d_t=D_T) as w:
+        with pytest.raises(StoreError, match="poses row 12 column 1 is infinite"):
+            w.add_trajectory("a", p, frames(10, 0))
+        w.abort()
+
+
+def test_corrupt_step_scale_is_caught_at_open(small):
+    st, _ = small
+    meta = st.manifest["arrays"]["traj_step_scale"]
+    f = st.path / meta["file"]
+    a = np.fromfile(f, dtype="<f4")
+    a[2] = np.inf
+    a.tofile(f)
+    with pytest.raises(StoreError, match=r"'traj_step_scale' row 2 \(trajectory 'missing'\) is inf"):
+        FeatureStore.open(st.path)
+
+
+def test_read_only_store_is_checked_but_not_recorded(small, monkeypatch):
+    st, _ = small
+
+    def refuse(*a, **k):
+        raise PermissionError("read-only file system")
+
+    monkeypatch.setattr(store_mod.atomic, "write_text", refuse)
+    with pytest.warns(UserWarning, match="verification not recorded"):
+        report = st.check_integrity("first_use")
+    assert report.hashed_files > 0 and not (st.path / store_mod.VERIFIED).exists()
+
+
+def test_corrupt_traj_len_is_caught_at_open(small):
+    st, _ = small
+    f = st.path / "traj_len.bin"
+    a = np.fromfile(f, dtype="<i8")
+    a[0] = 10_000
+    a.tofile(f)
+    with pytest.raises(StoreError, match=r"'traj_len' row 0 \(trajectory 'straight'\) is 10000, expected 0\.\.30"):
+        FeatureStore.open(st.path)

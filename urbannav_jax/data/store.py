@@ -19,13 +19,17 @@ import math
 import numbers
 import os
 import shutil
+import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
+from urbannav_jax import atomic
 from urbannav_jax.data.geometry import step_scale
+from urbannav_jax.errors import UserError
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
@@ -77,9 +81,64 @@ _ROWS: dict[str, Callable[[dict[str, int]], int]] = {
 }
 _COUNTS = ("trajectories", "frames", "pose_rows", "instructions", "targets", "goals")
 
+# Arrays a store may hold or lack. ``frames``: the RGB pixels of every frame, rows aligned with
+# ``visual``, S = ``manifest["frame_size"]``; all trajectories have them or none does.
+_OPTIONAL_SCHEMA: dict[str, tuple[str, tuple[str, ...]]] = {
+    "frames": ("uint8", ("frame_size", "frame_size", "3")),
+}
+_ROWS["frames"] = lambda c: c["frames"]
 
-class StoreError(RuntimeError):
+
+class StoreError(UserError, RuntimeError):
     """A feature store that is missing, damaged, or being written with invalid input."""
+
+
+VerifyMode = Literal["first_use", "always", "never"]
+_VERIFY_MODES: tuple[str, ...] = ("first_use", "always", "never")
+VERIFIED = ".verified.json"  # beside the arrays: which file contents were last checked
+VERIFIED_SCHEMA = "urbannav-store-verified/1"
+
+
+_EXPONENT_BITS = {2: 0x7C00, 4: 0x7F800000}  # float16 / float32: all set = inf or NaN
+
+
+def _nonfinite_rows(rows: np.ndarray) -> np.ndarray:
+    """Row mask of NaN/inf. A first pass over the exponent bits as integers (about 3x faster than
+    ``np.isfinite`` on float16) finds the common case, no bad value, at hashing speed."""
+    mask = _EXPONENT_BITS[rows.dtype.itemsize]
+    bits = rows.view(rows.dtype.str.replace("f", "u"))
+    if np.bitwise_and(bits, mask).max() != mask:
+        return np.zeros(len(rows), dtype=bool)
+    return ~np.isfinite(rows).reshape(len(rows), -1).all(axis=1)
+
+
+# Arrays scanned while they are hashed. Poses may hold NaN after a trajectory's usable prefix
+# (a lost pose truncates it there, docs/REFERENCE.md, 'Sampler'), never inf, and never NaN
+# inside the prefix the writer measured; features and text hold neither.
+_FINITE_SCANS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "visual": _nonfinite_rows, "text": _nonfinite_rows, "poses": _nonfinite_rows,
+}
+
+
+def _fill(fh, view: memoryview) -> int:
+    """Read into ``view`` until it is full or the file ends (a raw read may return less)."""
+    n = 0
+    while n < len(view) and (k := fh.readinto(view[n:])):
+        n += k
+    return n
+
+
+class IntegrityReport(NamedTuple):
+    """What ``FeatureStore.check_integrity`` did."""
+
+    hashed_files: int
+    hashed_bytes: int
+    unchanged_files: int  # skipped: same size and mtime as at the recorded verification
+    seconds: float
+
+    def __str__(self) -> str:
+        return (f"hashed {self.hashed_files} file(s), {self.hashed_bytes / 1e6:.1f} MB in {self.seconds:.2f} s; "
+                f"{self.unchanged_files} unchanged since the last verification")
 
 
 class Target(NamedTuple):
@@ -220,13 +279,15 @@ class StoreWriter:
 
     def add_trajectory(self, traj_id: str, poses: np.ndarray, visual: np.ndarray,
                        targets: Iterable[Target | Sequence] = (),
-                       frame_valid: np.ndarray | None = None) -> int:
+                       frame_valid: np.ndarray | None = None, frames: np.ndarray | None = None) -> int:
         """Append one trajectory; returns its index.
 
         poses (P, 7) 5 Hz rows ``x y z qx qy qz qw`` (NaN allowed; the 1 Hz prefix before the first
         NaN is the usable trajectory); visual (F, d_v) 1 Hz frame features; frame_valid (F,) 0/1
         (0 = feature missing: its row is stored as zeros and readers fall back to the previous
-        frame); targets: ``Target(t_g, instruction, distance, bbox)`` with 0 <= t_g < F.
+        frame); targets: ``Target(t_g, instruction, distance, bbox)`` with 0 <= t_g < F; frames
+        (F, S, S, 3) uint8 RGB pixels of the same frames (optional, but given for every trajectory
+        of a store or for none; S fixed by the first trajectory).
         """
         if self._done:
             raise StoreError(f"StoreWriter({self.path}): add_trajectory after finish()/abort()")
@@ -240,6 +301,10 @@ class StoreWriter:
         if poses.shape[1] != 7:
             raise StoreError(f"{where}: poses must have shape (P, 7) [x y z qx qy qz qw], got {poses.shape}")
         poses = poses.astype(np.float32)
+        if np.isinf(poses).any():  # as the official layout's check: NaN = a lost pose, inf = a fault
+            r, c = (int(v[0]) for v in np.nonzero(np.isinf(poses)))
+            raise StoreError(f"{where}: poses row {r} column {c} is infinite (NaN marks a lost pose; "
+                             "inf is not allowed)")
         sub = poses[:: self.pose_stride]
         n1 = valid_prefix_len(sub)
         qnorm = np.linalg.norm(sub[:n1, 3:], axis=1)
@@ -269,6 +334,7 @@ class StoreWriter:
                              f"(|value| > 65504 or NaN); mark it frame_valid=0 or rescale")
 
         tg, ti, td, tb = self._parse_targets(targets, n_frames, where)
+        pixels = self._check_frames(frames, n_frames, valid, where)
 
         idx = len(self._traj_ids)
         self._traj["traj_pose_offset"].append(self._poses.rows)
@@ -280,6 +346,8 @@ class StoreWriter:
         self._poses.append(poses)
         self._visual.append(visual16)
         self._frame_valid.append(valid.astype(np.uint8))
+        if pixels is not None:
+            self._frames.append(pixels)
         self._traj_ids[traj_id] = idx
         raw = traj_id.encode("utf-8")
         self._traj_id_bytes.append(np.frombuffer(raw, dtype=np.uint8))
@@ -290,6 +358,29 @@ class StoreWriter:
         self._targets["target_distance"].append(td)
         self._targets["target_bbox"].append(tb)
         return idx
+
+    def _check_frames(self, frames, n_frames: int, valid: np.ndarray, where: str) -> np.ndarray | None:
+        """The (F, S, S, 3) uint8 pixels to append (missing frames zeroed), or None."""
+        have = getattr(self, "_frames", None)
+        if frames is None:
+            if have is not None:
+                raise StoreError(f"{where}: frames missing, but earlier trajectories of this store have "
+                                 "them (give frames for every trajectory or for none)")
+            return None
+        if have is None and self._traj_ids:
+            raise StoreError(f"{where}: frames given, but earlier trajectories of this store have none "
+                             "(give frames for every trajectory or for none)")
+        a = np.asarray(frames)
+        size = have.row_shape[0] if have is not None else (a.shape[1] if a.ndim == 4 else 0)
+        if a.dtype != np.uint8 or a.ndim != 4 or a.shape[0] != n_frames or a.shape[3] != 3 or \
+                a.shape[1] != a.shape[2] or a.shape[1] != size or size < 1:
+            want = f"S={size}" if have is not None else "S"
+            raise StoreError(f"{where}: frames must be (F={n_frames}, {want}, {want}, 3) uint8 RGB, got "
+                             f"shape {a.shape} dtype {a.dtype}")
+        if have is None:
+            self._frames = _ArrayStream(self.tmp, "frames", "uint8", (size, size, 3))
+            self._streams.append(self._frames)
+        return np.where(valid[:, None, None, None], a, np.uint8(0))
 
     def _parse_targets(self, targets, n_frames: int, where: str):
         tg, ti, td, tb = [], [], [], []
@@ -381,6 +472,10 @@ class StoreWriter:
         manifest = {"schema_version": SCHEMA_VERSION, "d_v": self.d_v, "d_t": self.d_t,
                     "pose_stride": self.pose_stride, "encoders": self.encoders, "counts": counts,
                     "arrays": {k: arrays[k] for k in _SCHEMA}, "source": self.source}
+        frames = getattr(self, "_frames", None)
+        if frames is not None:  # absent keys keep a frame-less store's manifest as it always was
+            manifest["frame_size"] = frames.row_shape[0]
+            manifest["arrays"]["frames"] = arrays["frames"]
         with open(self.tmp / MANIFEST, "w") as f:  # written last: its presence means complete
             json.dump(manifest, f, indent=1)
             f.flush()
@@ -471,6 +566,7 @@ class FeatureStore:
     goal_t = _Array()
     goal_target_offset = _Array()
     goal_target_count = _Array()
+    frames = _Array()  # optional: check has_frames
 
     def __init__(self, path: Path, manifest: dict[str, Any]):
         self.path = path
@@ -493,7 +589,9 @@ class FeatureStore:
                 kind = "truncated" if have < want else "wrong size"
                 raise StoreError(f"{f}: {kind}: {have} bytes, shape {meta['shape']} {meta['dtype']} "
                                  f"needs {want}")
-        return cls(path, manifest)
+        store = cls(path, manifest)
+        store._check_small_tables()
+        return store
 
     # -- pickling: drop the maps, reopen lazily
 
@@ -559,6 +657,16 @@ class FeatureStore:
     def num_instructions(self) -> int:
         return int(self.manifest["counts"]["instructions"])
 
+    @property
+    def has_frames(self) -> bool:
+        """Whether the store holds the frames' pixels (``frame_pixels``)."""
+        return "frames" in self.manifest["arrays"]
+
+    @property
+    def frame_size(self) -> int | None:
+        """S of the stored (S, S, 3) frames, None without frames."""
+        return int(self.manifest["frame_size"]) if self.has_frames else None
+
     # -- per-item access
 
     def traj_id(self, i: int) -> str:
@@ -594,6 +702,19 @@ class FeatureStore:
         previous available frame, as the authors' loader walks back through its cache; before the
         first available frame (which the authors' loop never terminates on) the first one is used.
         """
+        return self._frame_rows(self.visual, i, frame_indices)
+
+    def frame_pixels(self, i: int, frame_indices: np.ndarray | Sequence[int]) -> np.ndarray:
+        """(n, S, S, 3) uint8 RGB pixels of trajectory i's frames, with ``frame_features``'s
+        fallback for a missing frame (so pixels and features always show the same frame)."""
+        if not self.has_frames:
+            raise StoreError(f"{self.path}: this store holds no frames (build it with frames, e.g. "
+                             "`extract --frames 224`, or read pixels from another frame source)")
+        return self._frame_rows(self.frames, i, frame_indices)
+
+    def available_frames(self, i: int, frame_indices: np.ndarray | Sequence[int]) -> np.ndarray:
+        """(n,) int64 the frames of trajectory i that ``frame_features`` reads for
+        ``frame_indices``: each index, or the previous available frame (see there)."""
         idx = np.asarray(frame_indices, dtype=np.int64)
         if idx.size and idx.min() < 0:
             raise IndexError(f"{self.path}: trajectory {i}: negative frame index {int(idx.min())}")
@@ -604,10 +725,15 @@ class FeatureStore:
             prev = np.maximum.accumulate(np.where(valid, np.arange(n), -1))
             idx = prev[idx]
             idx = np.where(idx < 0, int(np.argmax(valid)), idx)
+        return idx
+
+    def _frame_rows(self, array: np.ndarray, i: int, frame_indices) -> np.ndarray:
+        off = int(self.traj_frame_offset[i])
+        idx = self.available_frames(i, frame_indices)
         if idx.size and (np.diff(idx) == 1).all():  # the common case: one contiguous read
             lo = off + int(idx[0])
-            return np.array(self.visual[lo: lo + idx.size])
-        return np.asarray(self.visual[off + idx])
+            return np.array(array[lo: lo + idx.size])
+        return np.asarray(array[off + idx])
 
     def text_features(self, instr_ids: np.ndarray | Sequence[int] | int) -> np.ndarray:
         """(n, d_t) float16 (or (d_t,) for a scalar id)."""
@@ -616,16 +742,121 @@ class FeatureStore:
     # -- integrity
 
     def verify(self) -> None:
-        """Recompute every array's SHA-256 (streaming) and check the index tables' invariants."""
-        for name, meta in self.manifest["arrays"].items():
-            f = self.path / meta["file"]
-            sha = hashlib.sha256()
-            with open(f, "rb") as fh:
-                while chunk := fh.read(_HASH_CHUNK):
-                    sha.update(chunk)
-            if sha.hexdigest() != meta["sha256"]:
-                raise StoreError(f"{f}: SHA-256 mismatch for array {name!r} (file changed or corrupt)")
+        """Recompute every array's SHA-256 (streaming), scan features and poses for NaN/inf and
+        check the index tables' invariants. Records nothing (see ``check_integrity``)."""
+        for name in self.manifest["arrays"]:
+            self._hash_and_scan(name)
         self._check_tables()
+
+    def check_integrity(self, mode: VerifyMode = "first_use") -> IntegrityReport:
+        """Check the array files against the manifest before the store is used for work.
+
+        ``first_use``: hash each file once and record its size, mtime and SHA-256 in
+        ``<store>/.verified.json``; later calls rehash only a file whose size or mtime changed
+        (a store overwritten in place). ``always``: rehash every file. ``never``: trust the files.
+        Hashing also scans features and poses for NaN/inf. A mismatch is a StoreError naming the
+        file; a store directory that cannot be written is still checked, just not recorded.
+        """
+        if mode not in _VERIFY_MODES:
+            raise StoreError(f"{self.path}: verify mode {mode!r}, expected one of {list(_VERIFY_MODES)}")
+        arrays = self.manifest["arrays"]
+        if mode == "never":
+            return IntegrityReport(0, 0, len(arrays), 0.0)
+        t0 = time.perf_counter()
+        before = self._read_record() if mode == "first_use" else {}
+        record, hashed, nbytes = {}, 0, 0
+        for name, meta in arrays.items():
+            st = (self.path / meta["file"]).stat()
+            entry = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": meta["sha256"]}
+            if before.get(meta["file"]) != entry:
+                self._hash_and_scan(name)
+                hashed, nbytes = hashed + 1, nbytes + st.st_size
+            record[meta["file"]] = entry
+        if hashed:
+            self._check_tables()
+        if record != before:
+            try:
+                atomic.write_text(self.path / VERIFIED, json.dumps(
+                    {"schema": VERIFIED_SCHEMA, "files": record}, indent=1, sort_keys=True))
+            except OSError as e:
+                warnings.warn(f"{self.path}: verification not recorded ({e}); it will run again", stacklevel=2)
+        return IntegrityReport(hashed, nbytes, len(arrays) - hashed, time.perf_counter() - t0)
+
+    def _read_record(self) -> dict[str, dict[str, Any]]:
+        """The last recorded verification; a missing or unreadable record means none."""
+        try:
+            data = json.loads((self.path / VERIFIED).read_text())
+        except (OSError, ValueError):
+            return {}
+        files = data.get("files") if isinstance(data, dict) and data.get("schema") == VERIFIED_SCHEMA else None
+        return files if isinstance(files, dict) else {}
+
+    def _hash_and_scan(self, name: str) -> None:
+        """Stream one array file: its SHA-256 against the manifest, and the NaN/inf scan."""
+        meta = self.manifest["arrays"][name]
+        f = self.path / meta["file"]
+        dtype, row_shape = _le(meta["dtype"]), tuple(meta["shape"][1:])
+        row_bytes = max(1, math.prod(row_shape) * dtype.itemsize)
+        buf = bytearray(max(1, _HASH_CHUNK // row_bytes) * row_bytes)
+        scan = _FINITE_SCANS.get(name)
+        sha, row, bad = hashlib.sha256(), 0, []
+        with open(f, "rb", buffering=0) as fh:
+            while n := _fill(fh, memoryview(buf)):
+                chunk = memoryview(buf)[:n]
+                sha.update(chunk)
+                if scan is not None and n % row_bytes == 0:  # whole rows, except in a file cut short
+                    rows = np.frombuffer(chunk, dtype=dtype).reshape(-1, *row_shape)
+                    bad.append(row + np.flatnonzero(scan(rows)))
+                row += n // row_bytes
+        if sha.hexdigest() != meta["sha256"]:
+            raise StoreError(f"{f}: SHA-256 mismatch for array {name!r}: the file changed since the store "
+                             "was written (overwritten in place, or corrupt); rebuild the store")
+        rows = np.concatenate(bad) if bad else np.empty(0, np.int64)
+        if name == "poses" and rows.size:
+            rows = self._bad_pose_rows(rows)
+        if rows.size:
+            self._report_nonfinite(name, f, rows)
+
+    def _bad_pose_rows(self, nonfinite: np.ndarray) -> np.ndarray:
+        """Of the pose rows holding NaN/inf, those that are faults: inf, or NaN inside the usable
+        1 Hz prefix (``traj_len``) the writer measured."""
+        off = self.traj_pose_offset
+        t = np.searchsorted(off, nonfinite, side="right") - 1
+        k = nonfinite - off[t]
+        in_prefix = (k % self.pose_stride == 0) & (k // self.pose_stride < self.traj_len[t])
+        return nonfinite[in_prefix | np.isinf(self.poses[nonfinite]).any(axis=1)]
+
+    def _report_nonfinite(self, name: str, f: Path, rows: np.ndarray) -> None:
+        r = int(rows[0])
+        if name == "text":
+            where = f"instruction {r} ({self.instruction(r)[:40]!r})"
+        else:
+            off = self.traj_frame_offset if name == "visual" else self.traj_pose_offset
+            t = int(np.searchsorted(off, r, side="right")) - 1
+            unit = "frame" if name == "visual" else "5 Hz pose row"
+            where = f"trajectory {self.traj_id(t)!r} {unit} {r - int(off[t])}"
+        what = ("inf, or NaN before the trajectory's recorded end (NaN marks a lost pose and may only "
+                "follow it)") if name == "poses" else "NaN or inf"
+        raise StoreError(f"{f}: array {name!r} row {r} ({where}) holds {what}; {rows.size} such row(s)")
+
+    def _check_small_tables(self) -> None:
+        """Checks cheap enough for every open (one value per trajectory); the full scan of
+        features and poses is ``check_integrity``'s."""
+        def fail(name: str, t: int, value, expected: str) -> None:
+            raise StoreError(f"{self.path / self.manifest['arrays'][name]['file']}: array {name!r} row {t} "
+                             f"(trajectory {self.traj_id(t)!r}) is {value}, expected {expected} (the file is "
+                             "corrupt; rebuild the store)")
+
+        scale = self.traj_step_scale
+        bad = ~np.isfinite(scale) | (scale < 0)
+        if bad.any():
+            t = int(np.argmax(bad))
+            fail("traj_step_scale", t, float(scale[t]), "a finite number >= 0")
+        n, rows = self.traj_len, -(-self.traj_pose_len // self.pose_stride)  # 1 Hz rows each trajectory has
+        bad = (n < 0) | (n > rows)
+        if bad.any():
+            t = int(np.argmax(bad))
+            fail("traj_len", t, int(n[t]), f"0..{int(rows[t])} (its 1 Hz pose rows)")
 
     def _check_tables(self) -> None:
         def fail(what: str) -> None:
@@ -689,6 +920,22 @@ def _read_manifest(path: Path) -> dict[str, Any]:
         if meta["dtype"] != dtype or list(meta["shape"]) != want_shape:
             raise StoreError(f"{f}: arrays.{name} is {meta['dtype']} {meta['shape']}, expected {dtype} {want_shape}")
         if Path(meta["file"]).name != meta["file"]:
+            raise StoreError(f"{f}: arrays.{name}.file must be a plain file name, got {meta['file']!r}")
+    if "frames" in arrays:
+        size = m.get("frame_size")
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise StoreError(f"{f}: arrays.frames present but frame_size is {size!r} (expected a positive int)")
+        dims.update(frame_size=size, **{"3": 3})
+    for name, (dtype, trailing) in _OPTIONAL_SCHEMA.items():
+        meta = arrays.get(name)
+        if meta is None:
+            continue
+        if not isinstance(meta, dict) or not {"file", "dtype", "shape", "sha256"} <= set(meta):
+            raise StoreError(f"{f}: arrays.{name} lacks file/dtype/shape/sha256")
+        want_shape = [_ROWS[name](counts), *(dims[t] for t in trailing)]
+        if meta["dtype"] != dtype or meta["shape"] != want_shape:
+            raise StoreError(f"{f}: arrays.{name} is {meta['dtype']} {meta['shape']}, expected {dtype} {want_shape}")
+        if not isinstance(meta["file"], str) or Path(meta["file"]).name != meta["file"]:
             raise StoreError(f"{f}: arrays.{name}.file must be a plain file name, got {meta['file']!r}")
     return m
 
