@@ -4,13 +4,24 @@ import dataclasses
 
 import numpy as np
 import pytest
-
 from random_store import make_random_store
+
 from urbannav_jax.config import SamplerConfig
 from urbannav_jax.data.batch import Batch
-from urbannav_jax.data.pipeline import (GoalSource, build_eval_set, ensure_eval_set, eval_batches, eval_set_path,
-                                        example_batch, load_eval_set, num_eval_batches, num_usable_goals,
-                                        save_eval_set, split_trajectories, train_dataset)
+from urbannav_jax.data.pipeline import (
+    GoalSource,
+    build_eval_set,
+    ensure_eval_set,
+    eval_batches,
+    eval_set_path,
+    example_batch,
+    load_eval_set,
+    num_eval_batches,
+    num_usable_goals,
+    save_eval_set,
+    split_trajectories,
+    train_dataset,
+)
 from urbannav_jax.data.sampling import build_sample, usable_goals
 from urbannav_jax.data.store import StoreError, StoreWriter, Target
 
@@ -37,7 +48,8 @@ def assert_batches_equal(a, b):
 def test_batch_structure(store):
     (b,) = take(iter(train_dataset(store, CFG, seed=0, batch_size=4)), 1)
     assert isinstance(b, Batch)
-    shapes = {f: (getattr(b, f).shape, getattr(b, f).dtype.name) for f in Batch._fields}
+    assert b.image is None  # pixels only when asked for
+    shapes = {f: (getattr(b, f).shape, getattr(b, f).dtype.name) for f in Batch._fields if f != "image"}
     assert shapes == {"obs": ((4, 8, D_V), "float16"), "future": ((4, 8, D_V), "float16"),
                       "text": ((4, D_T), "float16"), "past": ((4, 8, 2), "float32"),
                       "waypoints": ((4, 8, 2), "float32"), "arrived": ((4,), "float32"),
@@ -176,3 +188,65 @@ def test_eval_set_from_another_store_is_rejected(store, tmp_path):
         other = w.finish(text_features=np.zeros((1, D_T)))
     with pytest.raises(StoreError, match="drawn from a different store"):
         eval_batches(other, es, CFG, 4)  # checked when called, not at the first batch
+
+
+# ----------------------------------------------------------------------------- pixels and workers
+
+
+class TaggedFrames:
+    """A frame source whose pixels name their frame: channel 0 trajectory, 1 frame, 2 = 7."""
+
+    frame_size = 4
+
+    def __call__(self, traj_index, frame_index):
+        img = np.full((4, 4, 3), 7, np.uint8)
+        img[..., 0], img[..., 1] = traj_index, frame_index
+        return img
+
+
+def assert_current_frames(store, batch):
+    """Every row's image is the frame of its obs[-1] (features are random: equal rows, same frame)."""
+    assert batch.image.shape == (batch.size, 4, 4, 3) and batch.image.dtype == np.uint8
+    for row in range(batch.size):
+        traj, frame = int(batch.image[row, 0, 0, 0]), int(batch.image[row, 0, 0, 1])
+        np.testing.assert_array_equal(store.frame_features(traj, [frame])[0], batch.obs[row, -1])
+
+
+def test_train_batches_carry_the_current_frame(store):
+    it = iter(train_dataset(store, CFG, seed=0, batch_size=4, with_image=True, frames=TaggedFrames()))
+    for b in take(it, 3):
+        assert_current_frames(store, b)
+        np.testing.assert_array_equal(b.image[:, 0, 0, 0], store.goal_traj[b.index])
+    plain = take(iter(train_dataset(store, CFG, seed=0, batch_size=4)), 3)
+    tagged = take(iter(train_dataset(store, CFG, seed=0, batch_size=4, with_image=True, frames=TaggedFrames())), 3)
+    assert_batches_equal(plain, [b._replace(image=None) for b in tagged])  # pixels change nothing else
+    ex = example_batch(store, CFG, 3, with_image=True, frames=TaggedFrames())
+    assert_current_frames(store, ex)
+
+
+def test_eval_batches_carry_the_current_frame(store):
+    es = build_eval_set(store, CFG, seed=0)
+    batches = list(eval_batches(store, es, CFG, 16, with_image=True, frames=TaggedFrames()))
+    for b in batches:
+        assert_current_frames(store, b)
+    real = np.concatenate([b.image[b.weight > 0, 0, 0, 1] for b in batches])
+    np.testing.assert_array_equal(real, es.specs.start + CFG.context - 1)
+    assert next(eval_batches(store, es, CFG, 16)).image is None
+
+
+def test_workers_give_the_same_batches_and_resume(store):
+    """Two Grain workers yield the serial batches, and iterator states move freely between
+    runs with and without workers (one worker pool: each costs seconds to start)."""
+    kw = dict(seed=5, batch_size=4, with_image=True, frames=TaggedFrames())
+    serial = take(iter(train_dataset(store, CFG, **kw)), 10)
+    plain = iter(train_dataset(store, CFG, **kw))
+    take(plain, 2)
+    it = iter(train_dataset(store, CFG, num_workers=2, **kw))
+    it.set_state(plain.get_state())  # saved without workers, resumed with them
+    assert_batches_equal(take(it, 5), serial[2:7])
+    state = it.get_state()
+    assert state == {"next_index": 7}  # the same state as without workers
+    it.close()
+    back = iter(train_dataset(store, CFG, **kw))  # saved with workers, resumed without
+    back.set_state(state)
+    assert_batches_equal(take(back, 3), serial[7:10])

@@ -21,8 +21,12 @@ class Batch(NamedTuple):
       step_scale (B,)        float32  metres per step unit (clamped at min_step_scale)
       weight     (B,)        float32  1 = real sample, 0 = padding
       index      (B,)        int64    store goal index (training) / eval-tuple index; -1 = padding
+      image      (B, S, S, 3) uint8   RGB pixels of the current frame (s + T - 1, the frame of
+                                      obs[:, -1]), S = 224 by default; None unless the pipeline was
+                                      asked for pixels (only the film_image policy reads them)
 
-    Features stay float16 on the host; the model casts.
+    Features stay float16 on the host; the model casts. Pixels stay uint8; the model normalises.
+    ``image=None`` is an empty pytree, so jit and sharding treat it as absent.
     """
 
     obs: Any
@@ -35,6 +39,7 @@ class Batch(NamedTuple):
     step_scale: Any
     weight: Any
     index: Any
+    image: Any = None
 
     @property
     def size(self) -> int:
@@ -47,8 +52,13 @@ SAMPLE_FIELDS = ("obs", "future", "text", "past", "waypoints", "arrived", "goal"
 
 def stack_samples(samples: list[dict[str, np.ndarray]], index: np.ndarray,
                   weight: np.ndarray | None = None) -> Batch:
-    """Stack per-sample dicts (``sampling.build_sample`` outputs) into a Batch."""
+    """Stack per-sample dicts (``sampling.build_sample`` outputs) into a Batch; an ``"image"``
+    entry, present in every sample or in none, becomes ``Batch.image``."""
     fields = {k: np.stack([s[k] for s in samples]) for k in SAMPLE_FIELDS}
     n = len(samples)
     w = np.ones(n, np.float32) if weight is None else np.asarray(weight, np.float32)
-    return Batch(**fields, weight=w, index=np.asarray(index, np.int64))
+    with_image = sum("image" in s for s in samples)
+    if with_image not in (0, n):
+        raise ValueError(f"stack_samples: {with_image} of {n} samples carry an image (all or none)")
+    image = np.stack([s["image"] for s in samples]) if with_image else None
+    return Batch(**fields, weight=w, index=np.asarray(index, np.int64), image=image)

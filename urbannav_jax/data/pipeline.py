@@ -9,6 +9,10 @@ Evaluation (``build_eval_set`` / ``ensure_eval_set`` / ``eval_batches``): the sa
 made once, stored beside the store as an ``.npz`` named by the seed and a hash of the sampler
 config, and replayed: every run scores the same samples (the authors' test loader re-draws them
 per run). Batches have a fixed shape; the last is padded with ``weight = 0`` rows.
+
+Pixels (``with_image=True``, for the film_image policy): each sample also carries the current
+frame (index ``start + context - 1``) from a ``FrameSource`` (``data.frames``), read in the
+Grain worker; ``Batch.image`` is None otherwise.
 """
 
 from __future__ import annotations
@@ -25,8 +29,9 @@ from pathlib import Path
 import grain
 import numpy as np
 
-from urbannav_jax.config import SamplerConfig
+from urbannav_jax.config import DataConfig, SamplerConfig
 from urbannav_jax.data.batch import Batch, stack_samples
+from urbannav_jax.data.frames import FrameSource, frame_source
 from urbannav_jax.data.sampling import SampleSpecs, build_sample, draw_spec, draw_specs, usable_goals
 from urbannav_jax.data.store import FeatureStore, StoreError
 
@@ -73,16 +78,36 @@ class GoalSource(grain.sources.RandomAccessDataSource):
         return f"GoalSource({self._where!r}, goals={len(self)})"
 
 
-class SampleGoal(grain.transforms.RandomMap):
-    """goal row -> one sample dict (+ its goal index), all randomness from Grain's per-element RNG."""
+def frame_source_for(data_cfg, store: FeatureStore) -> FrameSource:
+    """The frame source for ``store`` that ``data.frames`` selects (``data_cfg``: a DataConfig
+    or the whole Config); see ``urbannav_jax.data.frames.frame_source``."""
+    return frame_source(data_cfg, store)
 
-    def __init__(self, store: FeatureStore, cfg: SamplerConfig):
-        self.store, self.cfg = store, cfg
+
+def _image_source(store: FeatureStore, with_image: bool, frames: FrameSource | None) -> FrameSource | None:
+    if not with_image:
+        return None
+    return frames if frames is not None else frame_source(DataConfig(), store)
+
+
+def current_frame(frames: FrameSource, spec, cfg: SamplerConfig) -> np.ndarray:
+    """(S, S, 3) uint8 pixels of a sample's current frame, the frame of ``obs[-1]``."""
+    return frames(spec.traj, spec.start + cfg.context - 1)
+
+
+class SampleGoal(grain.transforms.RandomMap):
+    """goal row -> one sample dict (+ its goal index), all randomness from Grain's per-element RNG;
+    with a frame source, the sample also carries its current frame's pixels."""
+
+    def __init__(self, store: FeatureStore, cfg: SamplerConfig, frames: FrameSource | None = None):
+        self.store, self.cfg, self.frames = store, cfg, frames
 
     def random_map(self, goal_index, rng: np.random.Generator) -> dict[str, np.ndarray]:
         spec = draw_spec(self.store, int(goal_index), rng, self.cfg)
         sample = build_sample(self.store, spec, rng, self.cfg)
         sample["index"] = np.int64(goal_index)
+        if self.frames is not None:
+            sample["image"] = current_frame(self.frames, spec, self.cfg)
         return sample
 
 
@@ -100,27 +125,37 @@ def num_usable_goals(store: FeatureStore, sampler_cfg: SamplerConfig, trajectori
     return int(usable_goals(store, sampler_cfg, trajectories).shape[0])
 
 
-def example_batch(store: FeatureStore, sampler_cfg: SamplerConfig, batch_size: int) -> Batch:
-    """A real, deterministic, noise-free batch of the training shapes (for init and compiling)."""
+def example_batch(store: FeatureStore, sampler_cfg: SamplerConfig, batch_size: int, *,
+                  with_image: bool = False, frames: FrameSource | None = None) -> Batch:
+    """A real, deterministic, noise-free batch of the training shapes (for init and compiling);
+    ``with_image``/``frames`` as in ``train_dataset``."""
     goals = usable_goals(store, sampler_cfg)
     if len(goals) == 0:
         raise ValueError(f"{store.path}: no usable goals for the sampler config")
     goals = np.resize(goals, batch_size)  # cycles when the store has fewer goals than a batch
     specs = draw_specs(store, goals, np.random.default_rng(0), sampler_cfg)
-    return stack_samples([build_sample(store, specs[i], None, sampler_cfg) for i in range(batch_size)],
-                         index=goals)
+    source = _image_source(store, with_image, frames)
+    samples = []
+    for i in range(batch_size):
+        sample = build_sample(store, specs[i], None, sampler_cfg)
+        if source is not None:
+            sample["image"] = current_frame(source, specs[i], sampler_cfg)
+        samples.append(sample)
+    return stack_samples(samples, index=goals)
 
 
 def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int, batch_size: int,
                   trajectories: np.ndarray | None = None, process_index: int = 0, process_count: int = 1,
-                  num_workers: int = 0, read_options: grain.ReadOptions | None = None) -> grain.IterDataset:
+                  num_workers: int = 0, read_options: grain.ReadOptions | None = None,
+                  with_image: bool = False, frames: FrameSource | None = None) -> grain.IterDataset:
     """Endless training batches: ``Batch`` of numpy arrays with ``batch_size`` rows (this
     process's part of the global batch ``batch_size * process_count``).
 
     source (usable goals) -> this process's shard -> shuffle(seed) -> repeat (a new permutation
     per epoch) -> sample (Grain's per-element RNG) -> batch(drop_remainder) -> IterDataset.
     ``num_workers > 0`` adds Grain multiprocessing prefetch (same batches; the iterator state stays
-    checkpointable); ``read_options`` default: ``DEFAULT_READ_OPTIONS``.
+    checkpointable); ``read_options`` default: ``DEFAULT_READ_OPTIONS``. ``with_image`` fills
+    ``Batch.image`` from ``frames`` (default: ``data.frames=auto`` for this store).
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -137,12 +172,69 @@ def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int,
     sample_seed = int(np.random.SeedSequence([seed, process_index]).generate_state(1)[0])
     ds = (ds.shuffle(seed=seed)
           .repeat(None)
-          .random_map(SampleGoal(store, sampler_cfg), seed=sample_seed)
+          .random_map(SampleGoal(store, sampler_cfg, _image_source(store, with_image, frames)), seed=sample_seed)
           .batch(batch_size, drop_remainder=True, batch_fn=_collate))
     it = ds.to_iter_dataset(read_options or DEFAULT_READ_OPTIONS)
     if num_workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
-    return it
+    return _PortableState(it, num_workers)
+
+
+class _PortableState(grain.IterDataset):
+    """The pipeline with iterator states that do not depend on ``num_workers``.
+
+    State = ``{"next_index": batches consumed}``. With workers, Grain hands batch k to worker
+    ``k % N`` and records each worker's own count; these convert both ways, so a run saved with
+    one ``data.num_workers`` resumes exactly with another.
+    """
+
+    def __init__(self, parent: grain.IterDataset, num_workers: int):
+        super().__init__(parent)
+        self.num_workers = num_workers
+
+    def __iter__(self) -> grain.DatasetIterator:
+        return _PortableStateIterator(self._parent.__iter__(), self.num_workers)
+
+    def __str__(self) -> str:
+        return f"PortableState(num_workers={self.num_workers})"
+
+
+def _batches_consumed(state: dict) -> int:
+    if "next_index" in state:
+        return int(state["next_index"])
+    workers = state.get("iterators_in_use_states")
+    if (not isinstance(workers, list) or any("next_index" not in w for w in workers)
+            or any(state.get("exhausted", [])) or state.get("future_states")):
+        raise ValueError(f"unrecognised training-iterator state {state!r}")
+    return sum(int(w["next_index"]) for w in workers)
+
+
+def _state_for(consumed: int, num_workers: int) -> dict:
+    if num_workers == 0:
+        return {"next_index": consumed}
+    n = num_workers
+    return {"next_index_in_cycle": consumed % n, "next_index_in_datasets": n,
+            "iterators_in_use_indices": list(range(n)),
+            "iterators_in_use_states": [{"next_index": max(0, -(-(consumed - i) // n))} for i in range(n)],
+            "exhausted": [0] * n, "future_states": {}}
+
+
+class _PortableStateIterator(grain.DatasetIterator):
+    def __init__(self, parent: grain.DatasetIterator, num_workers: int):
+        super().__init__(parent)
+        self.num_workers = num_workers
+
+    def __next__(self) -> Batch:
+        return next(self._parent)
+
+    def get_state(self) -> dict:
+        return {"next_index": _batches_consumed(self._parent.get_state())}
+
+    def set_state(self, state: dict) -> None:
+        self._parent.set_state(_state_for(_batches_consumed(state), self.num_workers))
+
+    def close(self) -> None:
+        self._parent.close()
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -243,9 +335,13 @@ def ensure_eval_set(store: FeatureStore, store_dir: str | os.PathLike, sampler_c
     path = eval_set_path(store_dir, sampler_cfg, seed, samples_per_goal=samples_per_goal,
                          trajectories=trajectories)
     if path.is_file():
-        es = load_eval_set(path)
-        if es.fingerprint == store_fingerprint(store) and es.seed == seed:
-            return es
+        try:
+            es = load_eval_set(path)
+        except StoreError as e:  # a cache, drawn from the seed: redrawing gives the same set
+            warnings.warn(f"{e}; drawing it again", stacklevel=2)
+        else:
+            if es.fingerprint == store_fingerprint(store) and es.seed == seed:
+                return es
     es = build_eval_set(store, sampler_cfg, seed, samples_per_goal, trajectories)
     try:
         save_eval_set(path, es)
@@ -260,30 +356,37 @@ def num_eval_batches(eval_set: EvalSet, batch_size: int, process_count: int = 1)
 
 
 def eval_batches(store: FeatureStore, eval_set: EvalSet, sampler_cfg: SamplerConfig, batch_size: int, *,
-                 process_index: int = 0, process_count: int = 1) -> Iterator[Batch]:
+                 process_index: int = 0, process_count: int = 1, with_image: bool = False,
+                 frames: FrameSource | None = None) -> Iterator[Batch]:
     """Fixed-shape batches over the evaluation set, in order; the last is padded (weight 0,
     index -1, a copy of a real row so every value stays finite).
 
     Input noise comes from each sample's stored seed (none if ``sampler_cfg.eval_input_noise`` is
     False). ``batch_size`` is per process, as in ``train_dataset``: global batch k holds rows
     ``[k * batch_size * process_count, ...)``, process p yields its p-th slice of ``batch_size``
-    rows, and every process yields the same number of batches.
+    rows, and every process yields the same number of batches. ``with_image``/``frames`` as in
+    ``train_dataset``.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if eval_set.fingerprint != store_fingerprint(store):
         raise StoreError(f"{store.path}: the evaluation set was drawn from a different store")
-    return _eval_batches(store, eval_set, sampler_cfg, batch_size, process_index, process_count)
+    source = _image_source(store, with_image, frames)
+    return _eval_batches(store, eval_set, sampler_cfg, batch_size, process_index, process_count, source)
 
 
 def _eval_batches(store: FeatureStore, eval_set: EvalSet, sampler_cfg: SamplerConfig, batch_size: int,
-                  process_index: int, process_count: int) -> Iterator[Batch]:
+                  process_index: int, process_count: int, frames: FrameSource | None) -> Iterator[Batch]:
     step = batch_size * process_count  # rows of one global batch
     n = len(eval_set)
 
     def sample(i: int, noise: bool) -> dict[str, np.ndarray]:
         rng = np.random.default_rng(int(eval_set.noise_seed[i])) if noise else None
-        return build_sample(store, eval_set.specs[i], rng, sampler_cfg)
+        spec = eval_set.specs[i]
+        out = build_sample(store, spec, rng, sampler_cfg)
+        if frames is not None:
+            out["image"] = current_frame(frames, spec, sampler_cfg)
+        return out
 
     for b in range(num_eval_batches(eval_set, batch_size, process_count)):
         rows = b * step + process_index * batch_size + np.arange(batch_size)

@@ -7,12 +7,24 @@ test_unseen) so that ``python train.py`` needs no download.
 
 Modules: ``city`` (street grid, sidewalks, landmark taxonomy, pedestrians), ``walks`` (routing
 and human-like kinematics, DPVO-style poses), ``render`` (visibility, pinhole boxes, goal events,
-visual features), ``language`` (instructions, text encoder), ``build`` (splits and stores).
+visual features), ``picture`` (the camera's drawn RGB frames, for the pixel policy), ``language``
+(instructions, text encoder), ``build`` (splits and stores).
 """
 
-from urbannav_jax.synth.build import (ENCODERS, SPLITS, Encoders, SynthTrajectory, build_benchmark,
-                                      describe_split, ensure_benchmark, generate_split, split_city,
-                                      split_trajectory)
+from urbannav_jax.synth.build import (
+    ENCODERS,
+    SPLITS,
+    Encoders,
+    SynthTrajectory,
+    build_benchmark,
+    describe_split,
+    ensure_benchmark,
+    generate_split,
+    parse_traj_id,
+    split_city,
+    split_trajectory,
+    split_walk,
+)
 
 __all__ = ["ENCODERS", "SPLITS", "Encoders", "SynthTrajectory", "build_benchmark", "describe_split",
-           "ensure_benchmark", "generate_split", "split_city", "split_trajectory"]
+           "ensure_benchmark", "generate_split", "parse_traj_id", "split_city", "split_trajectory", "split_walk"]

@@ -9,6 +9,7 @@ byte-identical (``train_cities`` sets the cities of both train and test_seen, by
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +38,7 @@ _TRAIN_WALK, _SEEN_WALK, _UNSEEN_WALK = 20, 21, 22
 # Id numbering: test_seen walks and test_unseen cities get their own ranges, so ids are unique
 # across splits without depending on another split's size.
 _SEEN_WALK_BASE, _UNSEEN_CITY_BASE = 5000, 1000
+_TRAJ_ID_RE = re.compile(r"city(?P<city>\d+)_walk(?P<walk>\d+)")
 
 
 def _seq(cfg: SynthConfig, *key: int) -> np.random.SeedSequence:
@@ -149,10 +151,15 @@ class _Draft(NamedTuple):
     target_landmarks: list[int]
 
 
+def _walk_and_poses(cfg: SynthConfig, city: City, plan_s: np.random.SeedSequence,
+                    noise_s: np.random.SeedSequence) -> tuple[Walk, np.ndarray]:
+    walk = simulate_walk(city, _rng(plan_s), cfg.duration_s)
+    return walk, dpvo_poses(walk, _rng(noise_s), vo_noise=cfg.vo_noise, vo_drift=cfg.vo_drift)
+
+
 def _draft(cfg: SynthConfig, enc: Encoders, city: City, seq: np.random.SeedSequence, traj_id: str) -> _Draft:
     plan_s, noise_s, feat_s, lang_s = seq.spawn(4)  # independent: VO noise never moves the path
-    walk = simulate_walk(city, _rng(plan_s), cfg.duration_s)
-    poses = dpvo_poses(walk, _rng(noise_s), vo_noise=cfg.vo_noise, vo_drift=cfg.vo_drift)
+    walk, poses = _walk_and_poses(cfg, city, plan_s, noise_s)
     xz_f, yaw_f = walk.frames()
     scene = enc.visual.scene(city, xz_f, yaw_f, walk.clock + np.arange(len(xz_f), dtype=np.float64))
     events = goal_events(city, walk.xz, walk.yaw, POSE_HZ, radius=cfg.goal_radius)
@@ -191,6 +198,29 @@ def split_trajectory(split: str, cfg: SynthConfig, city: int, walk: int,
     enc = enc or Encoders.of(cfg)
     c = _city(cfg, p, city)
     return _finish(cfg, enc, c, [_draft(cfg, enc, c, *_walk_key(cfg, p, city, walk))])[0]
+
+
+def parse_traj_id(split: str, cfg: SynthConfig, traj_id: str) -> tuple[int, int]:
+    """(city, walk) numbers of a split's trajectory id (``split_trajectory`` arguments)."""
+    p = _plan(split, cfg)
+    m = _TRAJ_ID_RE.fullmatch(traj_id)
+    c, w = (int(m["city"]) - p.city_base, int(m["walk"]) - p.walk_base) if m else (-1, -1)
+    if not (0 <= c < p.cities and 0 <= w < p.walks):
+        raise ValueError(f"{traj_id!r} is not a trajectory of the benchmark's {split} split "
+                         f"({p.cities} cities x {p.walks} walks)")
+    return c, w
+
+
+def split_walk(split: str, cfg: SynthConfig, city: int, walk: int,
+               city_map: City | None = None) -> tuple[Walk, np.ndarray]:
+    """The true walk (map frame) of a split's trajectory and its (P, 7) float32 pose rows as the
+    store holds them, without the features or the language (a few milliseconds).
+    ``city_map``: that split's city number ``city``, if already generated."""
+    p = _plan(split, cfg)
+    seq, _ = _walk_key(cfg, p, city, walk)
+    plan_s, noise_s, _, _ = seq.spawn(4)  # the same children _draft takes
+    walk_, poses = _walk_and_poses(cfg, city_map or _city(cfg, p, city), plan_s, noise_s)
+    return walk_, poses.astype(np.float32)
 
 
 def generate_split(split: str, cfg: SynthConfig, enc: Encoders | None = None) -> Iterator[SynthTrajectory]:

@@ -23,8 +23,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from urbannav_jax.synth.city import (ATTR_WEIGHT, CLASSES, COLORS, DETAILS, MATERIALS, NAME_PREFIXES,
-                                     NAME_WEIGHT, STYLES, City, Concepts)
+from urbannav_jax.synth.city import (
+    ATTR_WEIGHT,
+    CLASSES,
+    COLORS,
+    DETAILS,
+    MATERIALS,
+    NAME_PREFIXES,
+    NAME_WEIGHT,
+    STYLES,
+    City,
+    Concepts,
+)
 
 RELATIONS = {
     "next": ("next to", "beside", "right next to"),
