@@ -3,10 +3,13 @@
     python benchmarks/bench_policy.py                      # film and mlp, official and small dims
     python benchmarks/bench_policy.py --dims small --variants film --repeats 7
     python benchmarks/bench_policy.py --dtype bfloat16 --json /tmp/bench.json
+    python benchmarks/bench_policy.py --dims official --variants film film_image --batch 4 16 --iters 2 --repeats 3
 
 Dims: ``official`` = attn 1024, 4 layers, 8 heads, D_v 1024, D_t 512, B 16 (the authors' run);
 ``small`` = attn 256, 2 layers, 4 heads, D_v 384, D_t 512, B 64 (the CPU configuration).
-Each timing is the best over ``--repeats`` rounds of ``--iters`` jitted steps (after a compile
+``--batch`` replaces the dims' batch size by one or more sizes; every row also gives samples/s.
+``film_image`` (the authors' CNN on the 224 x 224 current frame) gets uint8 pixels; the other
+variants ignore them. Each timing is the best over ``--repeats`` rounds of ``--iters`` jitted steps (after a compile
 and warm-up call); the median is printed beside it, since a shared CPU has slow phases.
 Also prints every variant's parameter count at the official dims (no weights allocated).
 """
@@ -45,7 +48,10 @@ VARIANTS = {
     "mlp_authors (no orientation head)": dict(fusion="mlp", orientation_head=False),
     "cross_attention": dict(fusion="cross_attention"),
     "cross_attention_pose_token": dict(fusion="cross_attention", pose_token=True),
+    "film_image": dict(fusion="film_image"),
+    "film_image_authors (no orientation head)": dict(fusion="film_image", orientation_head=False),
 }
+IMAGE_SIZE = 224
 
 
 def make_batch(b: int, d_v: int, d_t: int, context: int = 8, pred: int = 8, seed: int = 0) -> Batch:
@@ -61,14 +67,19 @@ def make_batch(b: int, d_v: int, d_t: int, context: int = 8, pred: int = 8, seed
         step_scale=np.ones(b, np.float32),
         weight=np.ones(b, np.float32),
         index=np.arange(b, dtype=np.int64),
+        image=r.integers(0, 256, (b, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8),
     )
 
 
-def build(dims: str, variant: str, dtype: str) -> dict:
+def build(dims: str, variant: str, dtype: str, batch_size: int | None = None) -> dict:
     """The jitted forward and forward+backward of one configuration, compiled and warmed up."""
     d = DIMS[dims]
     cfg = ModelConfig(**d["model"], **VARIANTS[variant], dtype=dtype)
-    batch = jax.device_put(make_batch(d["batch"], d["d_v"], d["d_t"]))
+    batch_size = batch_size or d["batch"]
+    batch = make_batch(batch_size, d["d_v"], d["d_t"])
+    if not policy.reads_pixels(cfg):
+        batch = batch._replace(image=None)
+    batch = jax.device_put(batch)
     variables = policy.init(jax.random.key(0), batch, cfg)
     loss_cfg = LossConfig()
 
@@ -82,7 +93,7 @@ def build(dims: str, variant: str, dtype: str) -> dict:
              "fwd_bwd": (grad_step, (variables["params"], variables["batch_stats"], batch))}
     for fn, args in calls.values():
         jax.block_until_ready(fn(*args))  # compile + warm-up
-    return {"dims": dims, "variant": variant, "dtype": dtype, "batch": d["batch"],
+    return {"dims": dims, "variant": variant, "dtype": dtype, "batch": batch_size,
             "params": policy.count_params(variables["params"]), "calls": calls}
 
 
@@ -103,6 +114,7 @@ def time_all(benches: list[dict], iters: int, repeats: int) -> list[dict]:
         row = {k: v for k, v in b.items() if k != "calls"}
         for k in b["calls"]:
             row[f"{k}_ms"], row[f"{k}_median_ms"] = min(runs[i, k]), statistics.median(runs[i, k])
+            row[f"{k}_samples_s"] = 1e3 * b["batch"] / row[f"{k}_ms"]
         rows.append(row)
     return rows
 
@@ -112,7 +124,7 @@ def official_param_counts() -> dict[str, int]:
     counts = {}
     for name, overrides in VARIANTS.items():
         cfg = ModelConfig(**overrides)
-        shapes = jax.eval_shape(lambda k, b: policy.init(k, b, cfg), jax.random.key(0), batch)
+        shapes = jax.eval_shape(lambda k, b, cfg=cfg: policy.init(k, b, cfg), jax.random.key(0), batch)
         counts[name] = policy.count_params(shapes["params"])
     return counts
 
@@ -122,6 +134,7 @@ def main() -> None:
     ap.add_argument("--dims", nargs="+", default=list(DIMS), choices=list(DIMS))
     ap.add_argument("--variants", nargs="+", default=["film", "mlp"], choices=list(VARIANTS))
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    ap.add_argument("--batch", type=int, nargs="+", default=None, help="batch sizes (default: the dims' own)")
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", type=Path, help="also write the results here (atomically)")
@@ -133,15 +146,16 @@ def main() -> None:
     for name, n in counts.items():
         print(f"  {name:36s} {n:>12,d}")
 
-    benches = [build(dims, variant, args.dtype) for dims in args.dims for variant in args.variants]
+    benches = [build(dims, variant, args.dtype, b) for dims in args.dims for variant in args.variants
+               for b in (args.batch or [None])]
     rows = time_all(benches, args.iters, args.repeats)
     print(f"\nbest of {args.repeats} x {args.iters} steps (median):")
-    print("| dims | variant | dtype | B | params | forward ms | fwd+bwd ms |")
-    print("|---|---|---|---|---|---|---|")
+    print("| dims | variant | dtype | B | params | forward ms | fwd+bwd ms | fwd+bwd samples/s |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['dims']} | {r['variant']} | {r['dtype']} | {r['batch']} | {r['params']:,} | "
               f"{r['forward_ms']:.1f} ({r['forward_median_ms']:.1f}) | "
-              f"{r['fwd_bwd_ms']:.1f} ({r['fwd_bwd_median_ms']:.1f}) |")
+              f"{r['fwd_bwd_ms']:.1f} ({r['fwd_bwd_median_ms']:.1f}) | {r['fwd_bwd_samples_s']:,.1f} |")
     if args.json:
         payload = {"jax": jax.__version__, "platform": jax.devices()[0].platform, "param_counts": counts,
                    "results": rows}

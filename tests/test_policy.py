@@ -1,5 +1,6 @@
-"""The policy (SPEC 4): every variant's shapes, the authors' parameter counts, BatchNorm modes,
-jit / vmap / sharding, bfloat16, and parity with PyTorch's modules where torch is installed."""
+"""The policy (docs/REFERENCE.md, "Architecture"): every variant's shapes, the authors' parameter
+counts, BatchNorm modes, jit / vmap / sharding, bfloat16, and parity with PyTorch's modules where
+torch is installed. The film_image variant has its own file, tests/test_film_image.py."""
 
 from __future__ import annotations
 
@@ -52,7 +53,7 @@ def run(variables, batch, cfg, train=False, rng=None) -> policy.Outputs:
     return policy.apply(variables, batch, cfg, train=train, rng=rng)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _jitted_apply(cfg: ModelConfig, train: bool):
     return jax.jit(lambda v, b: policy.apply(v, b, cfg, train=train))
 
@@ -333,20 +334,27 @@ def test_mlp_fusion_equals_the_pytorch_reference_forward():
     decoder = [tnn.Linear(i, o) for i, o in zip(dims[:-1], dims[1:])]
     wp_head, arr_head = tnn.Linear(dims[-1], 2 * P), tnn.Linear(dims[-1], 1)
 
-    _torch_linear(text_lin, p["text_compress"]); _torch_norm(text_bn, p["text_compress_norm"], s["text_compress_norm"])
-    _torch_linear(vision, p["vision_compress"]); _torch_linear(coord, p["coord_compress"])
-    _torch_linear(lin1, p["fusion"]["linear1"]); _torch_norm(bn1, p["fusion"]["norm1"], s["fusion"]["norm1"])
-    _torch_linear(lin2, p["fusion"]["linear2"]); _torch_norm(bn2, p["fusion"]["norm2"], s["fusion"]["norm2"])
+    _torch_linear(text_lin, p["text_compress"])
+    _torch_norm(text_bn, p["text_compress_norm"], s["text_compress_norm"])
+    _torch_linear(vision, p["vision_compress"])
+    _torch_linear(coord, p["coord_compress"])
+    _torch_linear(lin1, p["fusion"]["linear1"])
+    _torch_norm(bn1, p["fusion"]["norm1"], s["fusion"]["norm1"])
+    _torch_linear(lin2, p["fusion"]["linear2"])
+    _torch_norm(bn2, p["fusion"]["norm2"], s["fusion"]["norm2"])
     for i, tl in enumerate(encoder.layers):
         q = p["encoder"][f"layer_{i}"]
         tl.self_attn.in_proj_weight.data = torch.tensor(np.asarray(q["self_attn"]["in_proj_kernel"]).T.copy())
         tl.self_attn.in_proj_bias.data = torch.tensor(np.asarray(q["self_attn"]["in_proj_bias"]).copy())
         _torch_linear(tl.self_attn.out_proj, q["self_attn"]["out_proj"])
-        _torch_linear(tl.linear1, q["linear1"]); _torch_linear(tl.linear2, q["linear2"])
-        _torch_norm(tl.norm1, q["norm1"]); _torch_norm(tl.norm2, q["norm2"])
+        _torch_linear(tl.linear1, q["linear1"])
+        _torch_linear(tl.linear2, q["linear2"])
+        _torch_norm(tl.norm1, q["norm1"])
+        _torch_norm(tl.norm2, q["norm2"])
     for i, lin in enumerate(decoder):
         _torch_linear(lin, p["decoder"][f"linear_{i}"])
-    _torch_linear(wp_head, p["waypoint_head"]); _torch_linear(arr_head, p["arrival_head"])
+    _torch_linear(wp_head, p["waypoint_head"])
+    _torch_linear(arr_head, p["arrival_head"])
 
     def torch_forward(train: bool):
         for m in (text_bn, bn1, bn2, encoder):

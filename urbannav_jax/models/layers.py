@@ -1,4 +1,4 @@
-"""Building blocks of the UrbanNav policy (SPEC 4), in Flax Linen.
+"""Building blocks of the UrbanNav policy (docs/REFERENCE.md, "Architecture"), in Flax Linen.
 
 Conventions every block shares, so that the model starts where the authors' PyTorch model
 starts and their checkpoints port by transposing weights:
@@ -17,7 +17,8 @@ starts and their checkpoints port by transposing weights:
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Literal
+from collections.abc import Callable
+from typing import Any, Literal
 
 import flax.linen as nn
 import jax
@@ -44,7 +45,7 @@ def dense(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, dtype: Dtype)
     """``x @ kernel + bias`` in ``dtype``, accumulated in float32 when ``dtype`` is narrower."""
     y = jnp.matmul(x.astype(dtype), kernel.astype(dtype), preferred_element_type=jnp.float32)
     if bias is not None:
-        y = y + bias.astype(jnp.float32)
+        y = y + bias.astype(jnp.float32).reshape((1,) * (y.ndim - 1) + (-1,))
     return y.astype(dtype)
 
 
@@ -95,7 +96,7 @@ def polar_embedding(coords_BxNx2: jax.Array, num_freqs: int) -> jax.Array:
     x, y = xy[..., 0:1], xy[..., 1:2]
     r = jnp.sqrt(x * x + y * y)
     theta = jnp.arctan2(y, x)
-    freqs = 2.0 ** jnp.arange(num_freqs, dtype=jnp.float32)
+    freqs = (2.0 ** jnp.arange(num_freqs, dtype=jnp.float32)).reshape((1,) * (xy.ndim - 1) + (-1,))
     return jnp.concatenate(
         [r, theta, jnp.sin(theta * freqs), jnp.cos(theta * freqs), jnp.sin(r * freqs), jnp.cos(r * freqs)],
         axis=-1,

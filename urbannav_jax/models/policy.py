@@ -1,4 +1,4 @@
-"""The UrbanNav policy (SPEC 4): one Linen module, every variant chosen by ``ModelConfig``.
+"""The UrbanNav policy (docs/REFERENCE.md, "Architecture"): one Linen module, every variant chosen by ``ModelConfig``.
 
 Functional boundary: ``init(rng, batch, cfg) -> variables`` and
 ``apply(variables, batch, cfg, *, train, rng) -> Outputs``. ``variables`` is a plain nested
@@ -13,13 +13,23 @@ Token layouts (A = attn_dim; C = context; every token has width A):
   the current frame's cached feature (``layers.FiLM``). ``film=False`` keeps the projected
   current obs unmodulated. With A == D_v the earlier obs enter raw, as in the authors' code;
   otherwise through ``vision_compress``.
+- ``film_image`` (the authors' UrbanNavFiLM as published): their FiLM CNN over the current
+  frame's pixels (``film_image.FiLMNetwork``), flattened and ``obsgoal_compress``-ed to D_v,
+  then ``[that, C-1 earlier obs raw, text]`` through the fusion MLP, exactly as their forward.
+  Their ``vision_compress``, ``coord_compress`` and ``sa_layer`` template are never called
+  there, so they hold no parameters here. Where this project's options go beyond theirs, its
+  conventions hold: with A != D_v the C obs-like tokens (the CNN's and the earlier obs) go
+  through ``vision_compress``; ``pose_token`` appends the pose token; ``orientation_head``
+  adds the heading head (the authors have none: set it false to get their model exactly);
+  ``film=False`` runs the CNN's residual blocks unmodulated.
 - ``mlp`` (the authors' UrbanNavMLP): ``[text, C obs]`` through the fusion MLP.
 - ``cross_attention`` (the authors' UrbanNavCrossAttention): the text, broadcast to C query
   slots, attends to the C projected obs in ``num_layers`` cross-attention layers; no fusion
   MLP. As in the code the C slots hold the same query, so without dropout they carry the
   same text-conditioned summary of the obs and differ only by their positions downstream.
   The authors' loop feeds every layer the original inputs, so only its last layer reaches
-  the output; the layers are chained here, as the loop's shape intends.
+  the output; the layers are chained here, as the loop's shape intends, unless
+  ``cross_attention_chained=False`` (an imported authors' checkpoint runs as theirs did).
 
 Then the past-pose token (polar embedding of the C past poses -> Linear -> A) is appended
 (always for ``mlp``, with ``pose_token`` otherwise), the sinusoidal positions are added, a
@@ -40,9 +50,11 @@ import jax
 import jax.numpy as jnp
 
 from urbannav_jax.config import ModelConfig
-from urbannav_jax.models import layers
+from urbannav_jax.models import film_image, layers
 
 ORIENTATION_EPS = 1e-6
+MISSING_IMAGE = ("Batch.image: model.fusion='film_image' reads the current frame's pixels (B, S, S, 3) uint8, "
+                 "got None (ask the pipeline for them: with_image=True)")
 
 
 class Outputs(NamedTuple):
@@ -70,12 +82,21 @@ def _compute_dtype(cfg: ModelConfig) -> Any:
     raise ValueError(f"model.dtype: expected 'float32' or 'bfloat16', got {cfg.dtype!r}")
 
 
+FUSIONS = ("film", "film_image", "mlp", "cross_attention")
+
+
 def uses_pose_token(cfg: ModelConfig) -> bool:
     return cfg.fusion == "mlp" or cfg.pose_token
 
 
+def reads_pixels(cfg: ModelConfig) -> bool:
+    """True for the variant that reads ``Batch.image`` (the pipeline must be asked for pixels)."""
+    return cfg.fusion == "film_image"
+
+
 class UrbanNavPolicy(nn.Module):
-    """Features in, waypoints out. Inputs: obs (B, C, D_v), text (B, D_t), past (B, C, 2)."""
+    """Features in, waypoints out. Inputs: obs (B, C, D_v), text (B, D_t), past (B, C, 2) and,
+    for film_image only, image (B, S, S, 3) uint8."""
 
     cfg: ModelConfig
     d_v: int
@@ -84,7 +105,8 @@ class UrbanNavPolicy(nn.Module):
     pred: int
 
     @nn.compact
-    def __call__(self, obs_BxCxDv: jax.Array, text_BxDt: jax.Array, past_BxCx2: jax.Array, *,
+    def __call__(self, obs_BxCxDv: jax.Array, text_BxDt: jax.Array, past_BxCx2: jax.Array,
+                 image_BxSxSx3: jax.Array | None = None, *,
                  train: bool) -> tuple[jax.Array, jax.Array | None, jax.Array, jax.Array | None]:
         """-> (waypoints (B,P,2), orientation (B,P,2) | None, arrival_logit (B,), features (B,P,D_v) | None)."""
         self._check_dims(obs_BxCxDv, text_BxDt, past_BxCx2)
@@ -92,17 +114,19 @@ class UrbanNavPolicy(nn.Module):
         obs, text = obs_BxCxDv.astype(dtype), text_BxDt.astype(dtype)  # features arrive as float16
         if cfg.fusion == "film":
             tokens, feature_start = self._film_tokens(obs, text, train)
+        elif cfg.fusion == "film_image":
+            tokens, feature_start = self._film_image_tokens(obs, text, image_BxSxSx3, train)
         elif cfg.fusion == "mlp":
             tokens, feature_start = self._mlp_tokens(obs, text, train)
         elif cfg.fusion == "cross_attention":
             tokens, feature_start = self._cross_attention_tokens(obs, text, train)
         else:
-            raise ValueError(f"model.fusion: expected 'film', 'mlp' or 'cross_attention', got {cfg.fusion!r}")
+            raise ValueError(f"model.fusion: expected one of {', '.join(FUSIONS)}, got {cfg.fusion!r}")
         if uses_pose_token(cfg):
             tokens = jnp.concatenate([tokens, self._pose_token(past_BxCx2)[:, None]], axis=1)
 
         b, length, a = tokens.shape
-        tokens = tokens + jnp.asarray(layers.sinusoidal_positions(length, a), dtype)
+        tokens = tokens + jnp.asarray(layers.sinusoidal_positions(length, a), dtype)[None]
         out_BxLxA = layers.TransformerEncoder(cfg.num_layers, cfg.num_heads, cfg.ff_factor, cfg.dropout,
                                               dtype, name="encoder")(tokens, deterministic=not train)
         if not cfg.decoder_dims:
@@ -178,6 +202,21 @@ class UrbanNavPolicy(nn.Module):
         tokens = jnp.concatenate([current[:, None], earlier, self._text_token(text, train)[:, None]], axis=1)
         return self._fuse(tokens, train), 1
 
+    def _film_image_tokens(self, obs: jax.Array, text: jax.Array, image: jax.Array | None,
+                           train: bool) -> tuple[jax.Array, int]:
+        cfg = self.cfg
+        if image is None:
+            raise ValueError(MISSING_IMAGE)
+        pixels = film_image.normalise_pixels(image, cfg.image_size)
+        feat_BxF = film_image.FiLMNetwork(cfg.image_channels, cfg.image_blocks, tuple(cfg.image_widths),
+                                          film=cfg.film, dtype=self._dtype(), name="obsgoal_encoder")(pixels, text)
+        current = layers.Linear(self.d_v, dtype=self._dtype(), name="obsgoal_compress")(feat_BxF)
+        visual_BxCxDv = jnp.concatenate([current[:, None], obs[:, :-1]], axis=1)
+        if cfg.attn_dim != self.d_v:
+            visual_BxCxDv = self._vision_compress(visual_BxCxDv)
+        tokens = jnp.concatenate([visual_BxCxDv, self._text_token(text, train)[:, None]], axis=1)
+        return self._fuse(tokens, train), 1
+
     def _mlp_tokens(self, obs: jax.Array, text: jax.Array, train: bool) -> tuple[jax.Array, int]:
         tokens = jnp.concatenate([self._text_token(text, train)[:, None], self._vision_compress(obs)], axis=1)
         return self._fuse(tokens, train), 1
@@ -185,12 +224,14 @@ class UrbanNavPolicy(nn.Module):
     def _cross_attention_tokens(self, obs: jax.Array, text: jax.Array, train: bool) -> tuple[jax.Array, int]:
         cfg = self.cfg
         keys_BxCxA = self._vision_compress(obs)
-        queries_BxCxA = jnp.broadcast_to(self._text_token(text, train)[:, None], keys_BxCxA.shape)
+        text_BxCxA = jnp.broadcast_to(self._text_token(text, train)[:, None], keys_BxCxA.shape)
+        queries_BxCxA = out_BxCxA = text_BxCxA
         for i in range(cfg.num_layers):
-            queries_BxCxA = layers.MultiHeadAttention(cfg.num_heads, cfg.dropout, self._dtype(),
-                                                      name=f"cross_attention_{i}")(
+            out_BxCxA = layers.MultiHeadAttention(cfg.num_heads, cfg.dropout, self._dtype(),
+                                                  name=f"cross_attention_{i}")(
                 queries_BxCxA, keys_BxCxA, deterministic=not train)
-        return queries_BxCxA, 0
+            queries_BxCxA = out_BxCxA if cfg.cross_attention_chained else text_BxCxA
+        return out_BxCxA, 0
 
 
 # ----------------------------------------------------------------------------- functional API
@@ -200,7 +241,7 @@ def make_module(cfg: ModelConfig, d_v: int, d_t: int, context: int, pred: int) -
     return UrbanNavPolicy(cfg, d_v=d_v, d_t=d_t, context=context, pred=pred)
 
 
-def _check_inputs(obs: Any, text: Any, past: Any) -> None:
+def _check_inputs(obs: Any, text: Any, past: Any, image: Any = None, cfg: ModelConfig | None = None) -> None:
     """Rank and batch checks that name the Batch field (dims are checked by the module)."""
     for name, arr, rank, layout in (("obs", obs, 3, "(B, C, D_v)"), ("text", text, 2, "(B, D_t)"),
                                     ("past", past, 3, "(B, C, 2)")):
@@ -210,6 +251,11 @@ def _check_inputs(obs: Any, text: Any, past: Any) -> None:
         raise ValueError(f"Batch.past: expected (B, C={obs.shape[1]}, 2), got shape {tuple(past.shape)}")
     if not obs.shape[0] == text.shape[0] == past.shape[0]:
         raise ValueError(f"Batch: obs, text and past disagree on B: {obs.shape[0]}, {text.shape[0]}, {past.shape[0]}")
+    if cfg is not None and reads_pixels(cfg):
+        if image is None:
+            raise ValueError(MISSING_IMAGE)
+        if image.ndim != 4 or image.shape[0] != obs.shape[0] or image.shape[-1] != 3:
+            raise ValueError(f"Batch.image: expected (B={obs.shape[0]}, S, S, 3) uint8, got shape {tuple(image.shape)}")
 
 
 def init(rng: jax.Array, example_batch: Any, cfg: ModelConfig) -> dict[str, Any]:
@@ -221,27 +267,36 @@ def init(rng: jax.Array, example_batch: Any, cfg: ModelConfig) -> dict[str, Any]
     """
     shape = lambda name: tuple(getattr(example_batch, name).shape)  # noqa: E731
     obs, text, past = (jnp.zeros(shape(name), jnp.float32) for name in ("obs", "text", "past"))
-    _check_inputs(obs, text, past)
+    image = None
+    if reads_pixels(cfg) and getattr(example_batch, "image", None) is not None:
+        image = jnp.zeros(shape("image"), jnp.uint8)
+    _check_inputs(obs, text, past, image, cfg)
     if len(shape("waypoints")) != 3 or shape("waypoints")[-1] != 2:
         raise ValueError(f"Batch.waypoints: expected (B, P, 2), got shape {shape('waypoints')}")
     module = make_module(cfg, d_v=obs.shape[-1], d_t=text.shape[-1], context=obs.shape[1],
                          pred=shape("waypoints")[1])
     # Eager on purpose: XLA takes seconds to compile the threefry draws of a jitted init, while
     # eager draws compile once per shape and are reused by every later init.
-    variables = module.init(rng, obs, text, past, train=False)
+    variables = module.init(rng, obs, text, past, image, train=False)
     return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
 
 
 def apply(variables: dict[str, Any], batch: Any, cfg: ModelConfig, *, train: bool,
           rng: jax.Array | None = None) -> Outputs:
-    """Run the policy on ``batch.obs``, ``batch.text``, ``batch.past`` (targets are not read)."""
-    return forward(variables, batch.obs, batch.text, batch.past, cfg, train=train, rng=rng)
+    """Run the policy on ``batch.obs``, ``batch.text``, ``batch.past`` and, for film_image,
+    ``batch.image`` (targets are not read)."""
+    return forward(variables, batch.obs, batch.text, batch.past, cfg, train=train, rng=rng,
+                   image=getattr(batch, "image", None))
 
 
 def forward(variables: dict[str, Any], obs_BxCxDv: jax.Array, text_BxDt: jax.Array, past_BxCx2: jax.Array,
-            cfg: ModelConfig, *, train: bool, rng: jax.Array | None = None) -> Outputs:
-    """``apply`` on bare arrays (the export boundary). ``rng`` feeds dropout when training."""
-    _check_inputs(obs_BxCxDv, text_BxDt, past_BxCx2)
+            cfg: ModelConfig, *, train: bool, rng: jax.Array | None = None,
+            image: jax.Array | None = None) -> Outputs:
+    """``apply`` on bare arrays (the export boundary). ``rng`` feeds dropout when training;
+    ``image`` (B, S, S, 3) uint8 is read by film_image only."""
+    _check_inputs(obs_BxCxDv, text_BxDt, past_BxCx2, image, cfg)
+    if not reads_pixels(cfg):
+        image = None
     params = variables["params"]
     pred = params["waypoint_head"]["kernel"].shape[-1] // 2
     module = make_module(cfg, d_v=obs_BxCxDv.shape[-1], d_t=text_BxDt.shape[-1], context=obs_BxCxDv.shape[1],
@@ -259,11 +314,11 @@ def forward(variables: dict[str, Any], obs_BxCxDv: jax.Array, text_BxDt: jax.Arr
     try:
         if bn_train:
             outs, updates = module.apply({"params": params, "batch_stats": batch_stats}, obs_BxCxDv, text_BxDt,
-                                         past_BxCx2, train=True, rngs=rngs, mutable=["batch_stats"])
+                                         past_BxCx2, image, train=True, rngs=rngs, mutable=["batch_stats"])
             batch_stats = updates["batch_stats"]
         else:
             outs = module.apply({"params": params, "batch_stats": batch_stats}, obs_BxCxDv, text_BxDt,
-                                past_BxCx2, train=train, rngs=rngs)
+                                past_BxCx2, image, train=train, rngs=rngs)
     except (flax.errors.ScopeParamShapeError, flax.errors.ScopeParamNotFoundError) as e:
         raise ValueError(f"these variables do not fit the batch or model config (obs {tuple(obs_BxCxDv.shape)}, "
                          f"text {tuple(text_BxDt.shape)}, fusion={cfg.fusion!r}): {e}") from None
