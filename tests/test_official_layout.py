@@ -68,7 +68,7 @@ def test_read_clean_trajectory_matches_the_files(tmp_path):
     expected = [(int(k), e["prompt"], e["distance"], tuple(map(float, e["bbox"])))
                 for k in sorted(labels) for e in labels[k]]
     assert [tuple(e) for e in traj.labels] == expected
-    store = pytest.importorskip("urbannav_jax.data.store")
+    from urbannav_jax.data import store  # a broken store module fails this test, never skips it
     target = store.Target(*traj.labels[0])  # positional conversion for the store writer
     assert (target.instruction, target.distance) == (traj.labels[0].prompt, traj.labels[0].distance)
     assert traj.goals == tuple(sorted(int(k) for k in labels))

@@ -145,3 +145,20 @@ def test_tables_imports_stdlib_only():
     code = "import sys, urbannav_jax.tables; print([m for m in sys.modules if m.split('.')[0] in ('numpy', 'jax')])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_caption_under_markdown_and_in_a_latex_float_not_in_csv():
+    t = table1(TABLE1_ROWS, include_published=True, caption="Measured rows: official metrics (5% off)")
+    md = to_markdown(t).splitlines()
+    assert md[-2:] == ["", "Measured rows: official metrics (5% off)"]
+    tex = to_latex(t).splitlines()
+    assert tex[:3] == [r"\begin{table}[t]", r"\centering", r"\begin{tabular}{lcccccccc}"]
+    assert tex[-2:] == [r"\caption{Measured rows: official metrics (5\% off)}", r"\end{table}"]
+    assert "Measured" not in to_csv(t)
+    assert to_latex(table1(TABLE1_ROWS)).splitlines()[0] == r"\begin{tabular}{lcccccccc}"  # no caption, no float
+
+
+def test_write_tables_passes_captions(tmp_path):
+    write_tables(tmp_path, TABLE1_ROWS, TABLE3_ROWS, captions={"table1": "one", "table3": "three"})
+    assert (tmp_path / "table1.md").read_text().endswith("\none\n")
+    assert r"\caption{three}" in (tmp_path / "table3.tex").read_text()

@@ -3,10 +3,11 @@
 import dataclasses
 import json
 
+import jax
 import numpy as np
 import pytest
-
 from random_store import make_dataset
+
 from urbannav_jax import config as config_lib
 from urbannav_jax.training import loop, run_files
 
@@ -31,12 +32,12 @@ def test_run_directory_contents_and_results(data_root, tmp_path):
     run = tmp_path / "a"
     assert {"config.yaml", "metrics.jsonl", "params.safetensors", "results.json"} <= {p.name for p in run.iterdir()}
     assert config_lib.load_config(run / "config.yaml") == cfg
-    lines = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
-    train_lines = [l for l in lines if l["split"] == "train"]
-    assert [l["step"] for l in train_lines] == [2, 4, 6]
-    assert all(np.isfinite(l["loss"]) and l["samples_per_s"] > 0 for l in train_lines)
+    lines = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
+    train_lines = [ln for ln in lines if ln["split"] == "train"]
+    assert [ln["step"] for ln in train_lines] == [2, 4, 6]
+    assert all(np.isfinite(ln["loss"]) and ln["samples_per_s"] > 0 for ln in train_lines)
     assert {"reg", "ori", "arr", "hall"} <= set(train_lines[0])
-    assert [l["step"] for l in lines if l["split"] == "val"] == [3, 6]
+    assert [ln["step"] for ln in lines if ln["split"] == "val"] == [3, 6]
     assert res["steps"] == 6 and set(res["splits"]) == {"test_seen", "test_unseen"}
     for split in res["splits"].values():
         assert {"AOE", "MAOE", "ADE", "MADE", "arrival_acc"} <= set(split["exact"])
@@ -75,17 +76,19 @@ def test_text_blind_ignores_the_instruction(data_root, tmp_path):
     store = FeatureStore.open(data_root / "test_unseen")
     batch = pipeline.example_batch(store, cfg.sampler, 4)
     other = batch._replace(text=np.random.default_rng(0).normal(size=batch.text.shape).astype(batch.text.dtype))
+    from urbannav_jax.evaluation.predictions import policy_predictor
     from urbannav_jax.training import distributed
-    predictor = loop.policy_predictor(variables, cfg, distributed.make_mesh())
-    np.testing.assert_array_equal(predictor(batch)["waypoints"], predictor(other)["waypoints"])
-    seeing = loop.policy_predictor(variables, dataclasses.replace(
+    predictor = policy_predictor(variables, cfg, distributed.make_mesh())
+    waypoints = lambda p, b: jax.device_get(p(b).waypoints)  # noqa: E731
+    np.testing.assert_array_equal(waypoints(predictor, batch), waypoints(predictor, other))
+    seeing = policy_predictor(variables, dataclasses.replace(
         cfg, train=dataclasses.replace(cfg.train, text_blind=False)), distributed.make_mesh())
-    assert not np.array_equal(seeing(batch)["waypoints"], seeing(other)["waypoints"])
+    assert not np.array_equal(waypoints(seeing, batch), waypoints(seeing, other))
 
 
 def test_non_finite_loss_stops_with_a_clear_message(data_root, tmp_path):
     cfg = tiny_cfg(data_root, tmp_path, "train.steps=6", "train.name=nan", "optim.lr=1e30", "optim.grad_clip=0")
-    with pytest.raises(loop.NonFiniteLossError, match="non-finite loss at step"):
+    with pytest.raises(loop.NonFiniteLossError, match="non-finite training metrics at step"):
         loop.train_and_evaluate(cfg)
 
 
@@ -123,13 +126,18 @@ def test_data_parallel_over_eight_devices_matches_one_device(data_root, tmp_path
 
 
 def test_tables_command_rescores_runs_on_one_evaluation_set(data_root, tmp_path):
-    from urbannav_jax.training import benchmark_tables
+    from urbannav_jax.evaluation import rescore
     loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=2", "train.name=full"))
     loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=2", "train.name=nofilm", "model.film=false"))
-    written = benchmark_tables.main([tmp_path / "full", tmp_path / "nofilm"], tmp_path / "tables",
+    written = rescore.main([tmp_path / "full", tmp_path / "nofilm"], tmp_path / "tables",
                                     ["constant_velocity"], published=False, samples_per_goal=2)
     assert {p.name for p in written} == {f"table{i}.{e}" for i in (1, 3) for e in ("md", "csv", "tex")}
-    rows = [l.split(",")[0] for l in (tmp_path / "tables" / "table1.csv").read_text().splitlines()]
+    rows = [ln.split(",")[0] for ln in (tmp_path / "tables" / "table1.csv").read_text().splitlines()]
     assert {"full", "nofilm", "constant velocity"} <= set(rows)
     table3 = (tmp_path / "tables" / "table3.md").read_text()
     assert "| full | ✓ | ✓ |" in table3 and "| nofilm | ✗ | ✓ |" in table3
+    assert "exact metrics" in (tmp_path / "tables" / "table1.md").read_text()  # eval.mode, said in the caption
+    rescore.main([tmp_path / "full"], tmp_path / "published", [], published=True, samples_per_goal=2)
+    published = (tmp_path / "published" / "table1.md").read_text()
+    assert "official metrics (the authors' per-batch means, batch 16" in published
+    assert "UrbanNav (published)" in published

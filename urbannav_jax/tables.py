@@ -6,7 +6,9 @@ Table 3 (ablation, test-unseen): variants with FiLM / Hallucination checkmark co
 Inputs are the ``dict[str, float]`` that :func:`urbannav_jax.metrics.trajectory_metrics` returns;
 only AOE, MAOE, ADE and MADE are read, a missing or NaN value prints as a gap ("–" in Markdown,
 "--" in LaTeX, empty in CSV). Numbers have 2 decimals. With ``include_published=True`` the
-published anchors (SPEC 9) follow the measured rows, each method named "<name> (published)".
+published anchors (docs/REFERENCE.md, 'Published results') follow the measured rows, each method
+named "<name> (published)"; a ``caption`` (the metric mode, what the anchors are) goes under the
+Markdown and into a LaTeX ``table`` float.
 The LaTeX needs ``\\usepackage{amssymb}`` for ``\\checkmark`` (Table 3 only).
 """
 
@@ -32,7 +34,7 @@ def _m(aoe: float, maoe: float, ade: float, made: float) -> dict[str, float]:
     return dict(zip(METRICS, (aoe, maoe, ade, made)))
 
 
-# UrbanNav paper (AAAI 2026, arXiv 2512.09607), Tables 1 and 3, as distilled in SPEC section 9.
+# UrbanNav paper (AAAI 2026, arXiv 2512.09607), Tables 1 and 3 (docs/REFERENCE.md, 'Published results').
 PUBLISHED_TABLE1: dict[str, dict[str, dict[str, float]]] = {
     "NoMaD + CLIP": {"test_seen": _m(22.85, 39.10, 3.61, 6.89), "test_unseen": _m(22.77, 39.12, 3.65, 6.96)},
     "ViNT + CLIP": {"test_seen": _m(13.37, 19.58, 1.32, 2.37), "test_unseen": _m(13.69, 20.08, 1.39, 2.50)},
@@ -60,6 +62,7 @@ class Table:
     columns: tuple[Column, ...]
     rows: tuple[tuple[Cell, ...], ...]  # measured
     reference_rows: tuple[tuple[Cell, ...], ...] = ()  # published, set apart in LaTeX by a rule
+    caption: str = ""  # what the numbers are (metric mode, published anchors); not in the CSV
 
 
 # ----------------------------------------------------------------------------- building
@@ -77,7 +80,8 @@ def _metric_cells(metrics: Mapping[str, float], where: str) -> tuple[float | Non
     return tuple(cells)
 
 
-def table1(rows: Mapping[str, Mapping[str, Mapping[str, float]]], include_published: bool = False) -> Table:
+def table1(rows: Mapping[str, Mapping[str, Mapping[str, float]]], include_published: bool = False,
+           caption: str = "") -> Table:
     """``rows``: method -> {"test_seen" | "test_unseen": metrics dict}; a missing split is a gap."""
 
     def build(src: Mapping, suffix: str) -> tuple[tuple[Cell, ...], ...]:
@@ -98,10 +102,10 @@ def table1(rows: Mapping[str, Mapping[str, Mapping[str, float]]], include_publis
         Column(f"{split}_{m}", m, group) for split, group in SPLITS.items() for m in METRICS
     )
     reference = build(PUBLISHED_TABLE1, PUBLISHED_SUFFIX) if include_published else ()
-    return Table(columns, build(rows, ""), reference)
+    return Table(columns, build(rows, ""), reference, caption)
 
 
-def table3(rows: Mapping[str, Mapping], include_published: bool = False) -> Table:
+def table3(rows: Mapping[str, Mapping], include_published: bool = False, caption: str = "") -> Table:
     """``rows``: variant -> {"film": bool, "hallucination": bool, "metrics": test-unseen metrics}."""
 
     def build(src: Mapping, suffix: str) -> tuple[tuple[Cell, ...], ...]:
@@ -123,7 +127,7 @@ def table3(rows: Mapping[str, Mapping], include_published: bool = False) -> Tabl
         Column("hallucination", "Hallucination"),
     ) + tuple(Column(m, m, SPLITS["test_unseen"]) for m in METRICS)
     reference = build(PUBLISHED_TABLE3, PUBLISHED_SUFFIX) if include_published else ()
-    return Table(columns, build(rows, ""), reference)
+    return Table(columns, build(rows, ""), reference, caption)
 
 
 # ----------------------------------------------------------------------------- rendering
@@ -146,6 +150,8 @@ def to_markdown(t: Table) -> str:
     lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(align) + " |"]
     for row in t.rows + t.reference_rows:
         lines.append("| " + " | ".join(_cell(v, gap="–", yes="✓", no="✗", text=esc) for v in row) + " |")
+    if t.caption:
+        lines += ["", t.caption]
     return "\n".join(lines) + "\n"
 
 
@@ -195,6 +201,8 @@ def to_latex(t: Table) -> str:
     if t.reference_rows:
         out += [r"\hline"] + body(t.reference_rows)
     out += [r"\hline", r"\end{tabular}"]
+    if t.caption:  # a float only when there is something to caption
+        out = [r"\begin{table}[t]", r"\centering", *out, rf"\caption{{{_latex_escape(t.caption)}}}", r"\end{table}"]
     return "\n".join(out) + "\n"
 
 
@@ -206,13 +214,16 @@ def write_tables(
     table1_rows: Mapping[str, Mapping[str, Mapping[str, float]]],
     table3_rows: Mapping[str, Mapping] | None = None,
     include_published: bool = False,
+    captions: Mapping[str, str] | None = None,
 ) -> list[Path]:
     """Write table1.{md,csv,tex} (and table3.* when given) into ``out_dir``; returns the paths.
+    ``captions``: {"table1": ..., "table3": ...}, printed under the Markdown and as the LaTeX caption.
     Every table is rendered before the first file is written, so bad input writes nothing."""
     out = Path(out_dir)
-    tables = {"table1": table1(table1_rows, include_published)}
+    captions = captions or {}
+    tables = {"table1": table1(table1_rows, include_published, captions.get("table1", ""))}
     if table3_rows is not None:
-        tables["table3"] = table3(table3_rows, include_published)
+        tables["table3"] = table3(table3_rows, include_published, captions.get("table3", ""))
     rendered = {
         out / f"{name}.{ext}": render(t)
         for name, t in tables.items()

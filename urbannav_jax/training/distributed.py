@@ -13,7 +13,14 @@ from typing import Any
 
 import jax
 import numpy as np
-from jax.sharding import AxisType, NamedSharding, PartitionSpec as P
+from jax.sharding import AxisType, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from urbannav_jax.errors import UserError
+
+
+class BatchSizeError(UserError, ValueError):
+    """A global batch that the devices of the mesh cannot share evenly."""
 
 
 def make_mesh(num_devices: int | None = None) -> jax.sharding.Mesh:
@@ -35,7 +42,7 @@ def check_batch_size(global_batch: int, mesh: jax.sharding.Mesh) -> int:
     """The per-process batch; a global batch that does not split evenly is a config error."""
     devices = mesh.devices.size
     if global_batch % devices:
-        raise ValueError(
+        raise BatchSizeError(
             f"train.batch_size={global_batch} must be a multiple of the {devices} devices of the mesh"
         )
     return global_batch // jax.process_count()

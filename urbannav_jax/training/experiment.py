@@ -1,8 +1,11 @@
-"""The main job and the benchmark tables built from run directories.
+"""The main job: data, the policy, its controls, the baselines, Table 1.
 
-``run_main_job(cfg)``: make sure the data exists (building the embedded benchmark on first
-use), train the policy, train each control (the text-blind model), score the constant-velocity
-baseline on the same fixed evaluation sets, and write the paper's Table 1 layout.
+``run_main_job(cfg)``: check every run directory the job will use (the policy's and each
+control's) against its recorded config, make sure the data exists (building the embedded
+benchmark on first use), train the policy, train each control (the text-blind model), score
+the constant-velocity baseline on the same fixed evaluation sets, and write the paper's Table 1
+layout, filled with ``eval.mode`` metrics. A job stopped by ``train.stop_after`` skips the
+controls and the tables and says how to resume.
 """
 
 from __future__ import annotations
@@ -13,15 +16,24 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from urbannav_jax import tables
-from urbannav_jax.config import Config
-from urbannav_jax.data.store import FeatureStore
-from urbannav_jax.training import baselines, loop, run_files
+from urbannav_jax import atomic, tables
+from urbannav_jax.config import CONTROLS, Config
+from urbannav_jax.errors import UserError
+from urbannav_jax.evaluation import baselines as baselines_lib
+from urbannav_jax.evaluation import rescore, scoring
+from urbannav_jax.training import loop
 
 SYNTH_DATASET = "urbannav_synth"
 METRIC_KEYS = ("AOE", "MAOE", "ADE", "MADE")
+OURS = "UrbanNav (ours)"
+
+
+class MissingStoreError(UserError, FileNotFoundError):
+    pass
+
+
+class UnknownControlError(UserError, ValueError):
+    pass
 
 
 def ensure_data(cfg: Config) -> Path:
@@ -37,7 +49,7 @@ def ensure_data(cfg: Config) -> Path:
         return root
     for split in (cfg.data.train_split, *cfg.data.eval_splits):
         if not (root / split / "manifest.json").is_file():
-            raise FileNotFoundError(
+            raise MissingStoreError(
                 f"{root / split}: no feature store (manifest.json missing). Build it with "
                 "`python -m urbannav_jax.extract` (see README, 'Training on the real UrbanNav data')."
             )
@@ -48,72 +60,67 @@ def control_config(cfg: Config, control: str) -> Config:
     if control == "text_blind":
         train = dataclasses.replace(cfg.train, text_blind=True, name=f"{cfg.train.name}_text_blind", controls=())
         return dataclasses.replace(cfg, train=train)
-    raise ValueError(f"train.controls: unknown control {control!r} (known: 'text_blind')")
+    raise UnknownControlError(f"train.controls: unknown control {control!r} (known: {', '.join(CONTROLS)})")
 
 
-def baseline_results(cfg: Config, name: str) -> dict:
-    if name != "constant_velocity":
-        raise ValueError(f"eval.baselines: unknown baseline {name!r} (known: 'constant_velocity')")
-    root = Path(cfg.data.root) / cfg.data.dataset
-    pred = cfg.sampler.pred
-
-    def predictor(batch):
-        return {"waypoints": baselines.constant_velocity(np.asarray(batch.past, np.float32), pred)}
-
-    out = {}
-    for split in cfg.data.eval_splits:
-        store = FeatureStore.open(root / split)
-        out[split] = loop.evaluate_predictor(predictor, store, root / split, cfg)
-    return out
-
-
-def table_rows(named_results: dict[str, dict]) -> dict[str, dict[str, dict]]:
-    """{method: results["splits"]} -> {method: {split: exact metrics}} for tables.py."""
-    return {m: {s: r[s]["exact"] for s in r} for m, r in named_results.items()}
+def control_label(control: str) -> str:
+    return f"UrbanNav, {control.replace('_', '-')}"
 
 
 def run_main_job(cfg: Config) -> dict[str, Any]:
     t0 = time.perf_counter()
+    jobs = {OURS: cfg, **{control_label(c): control_config(cfg, c) for c in cfg.train.controls}}
+    for job_cfg in jobs.values():  # reject a mismatched command before any data work or any write
+        loop.check_run_dir(job_cfg)
     ensure_data(cfg)
-    runs = {"UrbanNav (ours)": loop.train_and_evaluate(cfg)}
-    for control in cfg.train.controls:
-        ccfg = control_config(cfg, control)
-        runs[f"UrbanNav, {control.replace('_', '-')}"] = loop.train_and_evaluate(ccfg)
+    first = loop.train_and_evaluate(cfg)
+    if "stopped_at" in first:
+        skipped = [f"the {c.replace('_', '-')} control" for c in cfg.train.controls] + ["the baselines"]
+        print(f"main job stopped early; skipped: {', '.join(skipped)} and the tables. Run the same command "
+              "without train.stop_after to finish the policy; the rest runs after it.", flush=True)
+        return {"stopped_at": first["stopped_at"], "steps": first["steps"]}
+    runs = {OURS: first}
+    for label, job_cfg in list(jobs.items())[1:]:
+        runs[label] = loop.train_and_evaluate(job_cfg)
     split_results = {m: r["splits"] for m, r in runs.items()}
+    stores = scoring.open_eval_stores(cfg)
     for b in cfg.eval.baselines:
-        split_results[b.replace("_", " ")] = baseline_results(cfg, b)
+        split_results[baselines_lib.display_name(b)] = baselines_lib.baseline_results(cfg, b, stores)
 
-    run = run_files.RunDir(Path(cfg.train.run_dir) / cfg.train.name)
-    rows = table_rows(split_results)
-    written = tables.write_tables(run.path / "tables", rows)
+    run_dir = loop.run_path(cfg)
+    mode = cfg.eval.mode
+    rows = rescore.table_rows(split_results, mode)
+    caption = rescore.caption(mode, cfg.eval.official_batch_size, published=False)
+    written = tables.write_tables(run_dir / "tables", rows, captions={"table1": caption})
     summary = {
         "wall_time_s": time.perf_counter() - t0,
-        "methods": {m: {s: {k: v["exact"][k] for k in METRIC_KEYS} for s, v in r.items()} for m, r in split_results.items()},
+        "mode": mode,
+        "methods": {m: {s: {k: v[k] for k in METRIC_KEYS} for s, v in r.items()} for m, r in rows.items()},
         "tables": [str(p) for p in written],
     }
-    run_files.atomic.write_text(run.path / "main_job.json", json.dumps(summary, indent=2, allow_nan=True))
+    atomic.write_text(run_dir / "main_job.json", json.dumps(summary, indent=2, allow_nan=True))
     print()
-    print(tables.to_markdown(tables.table1(rows)))
+    print(tables.to_markdown(tables.table1(rows, caption=caption)))
     print()
-    for line in beat_checks(rows, cfg):
+    for line in beat_checks(rows):
         print(line)
-    print(f"\nmain job done in {summary['wall_time_s']:.0f} s; run directory: {run.path}")
+    print(f"\nmain job done in {summary['wall_time_s']:.0f} s; run directory: {run_dir}")
     return summary
 
 
-def beat_checks(rows: dict[str, dict[str, dict]], cfg: Config) -> list[str]:
+def beat_checks(rows: dict[str, dict[str, dict]]) -> list[str]:
     """One line per reference method: does the policy beat it on test-unseen AOE and ADE?"""
-    ours, split = "UrbanNav (ours)", "test_unseen"
-    if split not in rows.get(ours, {}):
+    split = "test_unseen"
+    if split not in rows.get(OURS, {}):
         return []
     lines = []
     for method, by_split in rows.items():
-        if method == ours or split not in by_split:
+        if method == OURS or split not in by_split:
             continue
-        wins = [k for k in ("AOE", "ADE") if rows[ours][split][k] < by_split[split][k]]
+        wins = [k for k in ("AOE", "ADE") if rows[OURS][split][k] < by_split[split][k]]
         verdict = "beats" if len(wins) == 2 else "does NOT beat"
         lines.append(
-            f"{ours} {verdict} {method} on {split}: AOE {rows[ours][split]['AOE']:.2f} vs "
-            f"{by_split[split]['AOE']:.2f}, ADE {rows[ours][split]['ADE']:.3f} vs {by_split[split]['ADE']:.3f}"
+            f"{OURS} {verdict} {method} on {split}: AOE {rows[OURS][split]['AOE']:.2f} vs "
+            f"{by_split[split]['AOE']:.2f}, ADE {rows[OURS][split]['ADE']:.3f} vs {by_split[split]['ADE']:.3f}"
         )
     return lines

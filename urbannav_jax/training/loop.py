@@ -1,9 +1,13 @@
-"""The training program: create_train_state / train_step / evaluate / train_and_evaluate.
+"""The training program: create_train_state / train_step / train_and_evaluate.
 
 ``train_step(state, batch, key) -> (state, metrics)`` is a pure function, compiled once ahead
-of the loop with explicit shardings and a donated state. Per-step randomness is
+of the loop with explicit shardings and a donated state and batch. Per-step randomness is
 ``fold_in(key, step)``, so a resumed run needs no RNG bookkeeping: the checkpoint holds the
-state and the Grain iterator, nothing else.
+state and the Grain iterator, nothing else. Scoring lives in ``urbannav_jax.evaluation``.
+
+A run directory is only written once the command is known to be accepted: the config check
+against what the directory already holds comes first, ``config.yaml`` is written after the
+checkpoint restored, and a finished run (final params + results) is reported, not retrained.
 """
 
 from __future__ import annotations
@@ -12,21 +16,27 @@ import dataclasses
 import functools
 import math
 import time
+import warnings
 from pathlib import Path
-from typing import Any, Callable, Iterator, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from urbannav_jax import metrics as metrics_lib
 from urbannav_jax.config import Config, ModelConfig
 from urbannav_jax.data import pipeline
 from urbannav_jax.data.batch import Batch
 from urbannav_jax.data.store import FeatureStore
+from urbannav_jax.errors import UserError
+from urbannav_jax.evaluation import scoring
+from urbannav_jax.evaluation.predictions import policy_predictor
 from urbannav_jax.models import policy
 from urbannav_jax.training import checkpointing, distributed, losses, optim, run_files
+
+# Metrics whose window value is the last step's (a state, a schedule), not the window mean.
+LAST_VALUE_METRICS = ("lr", "param_norm")
 
 
 class TrainState(NamedTuple):
@@ -36,7 +46,7 @@ class TrainState(NamedTuple):
     opt_state: Any
 
 
-class NonFiniteLossError(RuntimeError):
+class NonFiniteLossError(UserError, RuntimeError):
     pass
 
 
@@ -57,6 +67,8 @@ def create_train_state(rng: jax.Array, example: Batch, model_cfg: ModelConfig, t
 
 
 def train_step(state: TrainState, batch: Batch, key: jax.Array, *, cfg: Config, tx) -> tuple[TrainState, dict]:
+    """One update. Metrics: the loss and its terms, the global norms of the gradient, the update
+    and the new params, and ``lr``, the learning rate this update applied (``schedule(step)``)."""
     rng = jax.random.fold_in(key, state.step)
     batch = prepare_batch(batch, text_blind=cfg.train.text_blind)
 
@@ -69,77 +81,28 @@ def train_step(state: TrainState, batch: Batch, key: jax.Array, *, cfg: Config, 
     (total, (terms, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    metrics = {"loss": total, **terms, "grad_norm": optax.tree.norm(grads)}
-    lr = optim.current_learning_rate(state.opt_state)
+    metrics = {"loss": total, **terms, "grad_norm": optax.tree.norm(grads),
+               "update_norm": optax.tree.norm(updates), "param_norm": optax.tree.norm(params)}
+    lr = optim.applied_learning_rate(opt_state)  # the new state records the rate it just used
     if lr is not None:
         metrics["lr"] = lr
     return TrainState(state.step + 1, params, batch_stats, opt_state), metrics
 
 
-def predict(variables: dict, batch: Batch, *, model_cfg: ModelConfig, text_blind: bool) -> dict:
-    out = policy.apply(variables, prepare_batch(batch, text_blind=text_blind), model_cfg, train=False)
-    return {"waypoints": out.waypoints, "arrival_logit": out.arrival_logit}
-
-
-# ----------------------------------------------------------------------------- evaluation
-
-
-Predictor = Callable[[Batch], dict]  # host Batch -> {"waypoints": (B,P,2), "arrival_logit": (B,) or absent}
-
-
-def collect_predictions(predictor: Predictor, batches: Iterator[Batch]) -> dict[str, np.ndarray]:
-    """Run a predictor over padded evaluation batches; return the real rows only."""
-    parts: dict[str, list] = {"pred": [], "gt": [], "logit": [], "arrived": [], "step_scale": [], "index": []}
-    has_logit = True
-    for batch in batches:
-        out = jax.device_get(predictor(batch))
-        keep = np.asarray(batch.weight) > 0
-        parts["pred"].append(np.asarray(out["waypoints"])[keep])
-        parts["gt"].append(np.asarray(batch.waypoints)[keep])
-        parts["arrived"].append(np.asarray(batch.arrived)[keep])
-        parts["step_scale"].append(np.asarray(batch.step_scale)[keep])
-        parts["index"].append(np.asarray(batch.index)[keep])
-        if out.get("arrival_logit") is None:
-            has_logit = False
-        else:
-            parts["logit"].append(np.asarray(out["arrival_logit"])[keep])
-    result = {k: np.concatenate(v) for k, v in parts.items() if v and (k != "logit" or has_logit)}
-    order = np.argsort(result["index"], kind="stable")  # eval-set order, whatever the batching
-    return {k: v[order] for k, v in result.items()}
-
-
-def score(preds: dict[str, np.ndarray], official_batch_size: int) -> dict[str, dict[str, float]]:
-    """Exact metrics (steps and metres) and the authors' official per-batch metrics."""
-    logits, labels = preds.get("logit"), preds["arrived"] if "logit" in preds else None
-    scale = preds["step_scale"][:, None, None]
-    out = {
-        "exact": metrics_lib.trajectory_metrics(preds["pred"], preds["gt"], logits, labels, mode="exact"),
-        "exact_metres": metrics_lib.trajectory_metrics(
-            preds["pred"] * scale, preds["gt"] * scale, logits, labels, mode="exact"
-        ),
-    }
-    if len(preds["pred"]) >= official_batch_size:
-        out["official"] = metrics_lib.trajectory_metrics(
-            preds["pred"], preds["gt"], logits, labels, mode="official", batch_size=official_batch_size
-        )
-    out["num_samples"] = int(len(preds["pred"]))
-    return out
-
-
-@functools.cache
-def _jitted_predict(model_cfg: ModelConfig, text_blind: bool, mesh) -> Callable:
-    # One jitted function per (model config, mesh): validation every N steps and the final
-    # evaluation of every split reuse one compilation.
-    return jax.jit(
-        functools.partial(predict, model_cfg=model_cfg, text_blind=text_blind),
-        in_shardings=(distributed.replicated(mesh), distributed.batch_sharded(mesh)),
+def compile_train_step(cfg: Config, tx, mesh, state: TrainState, example: Batch, key: jax.Array):
+    """``train_step`` lowered and compiled for these shapes, state and batch donated."""
+    repl, data_sharding = distributed.replicated(mesh), distributed.batch_sharded(mesh)
+    step_fn = jax.jit(
+        functools.partial(train_step, cfg=cfg, tx=tx),
+        in_shardings=(repl, data_sharding, repl),
+        out_shardings=(repl, repl),
+        donate_argnums=(0, 1),
     )
-
-
-def policy_predictor(variables: dict, cfg: Config, mesh) -> Predictor:
-    fn = _jitted_predict(cfg.model, cfg.train.text_blind, mesh)
-    data_sharding = distributed.batch_sharded(mesh)
-    return lambda batch: fn(variables, distributed.to_global(batch, data_sharding))
+    with warnings.catch_warnings():
+        # The float16 feature buffers of a batch match no output; donating them still frees
+        # them as soon as the step has read them, which is the point.
+        warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
+        return step_fn.lower(state, distributed.to_global(example, data_sharding), key).compile()
 
 
 # ----------------------------------------------------------------------------- the program
@@ -150,18 +113,18 @@ class Datasets:
     train: FeatureStore
     train_trajectories: np.ndarray
     val_trajectories: np.ndarray
-    eval_stores: dict[str, tuple[FeatureStore, Path]]
+    eval_stores: scoring.EvalStores
 
 
 def open_datasets(cfg: Config) -> Datasets:
     root = Path(cfg.data.root) / cfg.data.dataset
     train = FeatureStore.open(root / cfg.data.train_split)
+    train.check_integrity(cfg.data.verify)  # a store overwritten in place stops here, before any training
     train_traj, val_traj = pipeline.split_trajectories(
         train, val_fraction=cfg.data.val_fraction, seed=cfg.data.val_seed,
         max_train_trajectories=cfg.data.max_train_trajectories,
     )
-    evals = {s: (FeatureStore.open(root / s), root / s) for s in cfg.data.eval_splits}
-    return Datasets(train, train_traj, val_traj, evals)
+    return Datasets(train, train_traj, val_traj, scoring.open_eval_stores(cfg))
 
 
 def total_steps(cfg: Config, num_train_goals: int) -> int:
@@ -170,40 +133,102 @@ def total_steps(cfg: Config, num_train_goals: int) -> int:
     return max(1, math.ceil(cfg.train.epochs * num_train_goals / cfg.train.batch_size))
 
 
+def one_off_setup():
+    """Eager, once-per-run work (keys, init, restore) may move small host values implicitly; the
+    step loop and evaluation may not (the tests run them under ``transfer_guard("disallow")``)."""
+    return jax.transfer_guard("allow")
+
+
+def run_path(cfg: Config) -> Path:
+    return Path(cfg.train.run_dir) / cfg.train.name
+
+
+def check_run_dir(cfg: Config) -> run_files.RunDir:
+    """The run directory of ``cfg``, after checking that ``cfg`` may continue what it holds.
+
+    Reads only; raises ``CheckpointMismatchError`` when the recorded config differs in a key
+    that is not resumable, before anything is written or any data is touched.
+    """
+    run = run_files.RunDir(run_path(cfg))
+    changed = run.config_changes(cfg)
+    if changed:
+        raise checkpointing.mismatch_error(run.path / run_files.CONFIG_FILE, "this run directory", changed, run.path)
+    return run
+
+
 def _check_finite(records: list[dict], first_step: int) -> None:
     for i, rec in enumerate(records):
-        if not math.isfinite(rec["loss"]):
-            bad = {k: v for k, v in rec.items() if not math.isfinite(v)}
+        bad = {k: v for k, v in rec.items() if not math.isfinite(v)}
+        if bad:
             raise NonFiniteLossError(
-                f"non-finite loss at step {first_step + i + 1}: {bad}. The run stopped; the last "
-                "checkpoint (if any) is intact. Lower optim.lr, set optim.grad_clip, or check the data."
+                f"non-finite training metrics at step {first_step + i + 1}: {bad}. The run stopped before "
+                "saving this state; the last checkpoint (if any) is intact. Lower optim.lr, set "
+                "optim.grad_clip, or check the data."
             )
 
 
 class _TrainLog:
-    """Step metrics between log boundaries: averaged into metrics.jsonl, shown on the bar."""
+    """Step metrics between log boundaries: averaged into metrics.jsonl, shown on the bar.
+
+    ``check`` reads the pending metrics back and stops on a non-finite value; it runs at every
+    log boundary and before every checkpoint, so a NaN state is never saved.
+    """
 
     def __init__(self, run: run_files.RunDir, batch_size: int, bar, start: int):
         self.run, self.batch_size, self.bar = run, batch_size, bar
-        self.pending: list[dict] = []
+        self.pending: list[dict] = []  # device arrays: read back only at boundaries, never blocking a step
+        self._records: list[dict] = []  # host floats of the pending steps already checked
         self._t, self._step = time.perf_counter(), start
 
-    def flush(self, step: int) -> None:
-        records = [{k: float(v) for k, v in r.items()} for r in jax.device_get(self.pending)]
+    def check(self, step: int) -> None:
+        fresh = [{k: float(v) for k, v in r.items()} for r in jax.device_get(self.pending)]
         self.pending = []
-        _check_finite(records, step - len(records))
+        _check_finite(fresh, step - len(fresh))
+        self._records += fresh
+
+    def flush(self, step: int) -> None:
+        self.check(step)
+        records, self._records = self._records, []
+        if not records:
+            return
         now = time.perf_counter()
         rate = (step - self._step) * self.batch_size / max(now - self._t, 1e-9)
         self._t, self._step = now, step
-        mean = {k: float(np.mean([r[k] for r in records])) for k in records[0]}
-        self.run.log({"step": step, "split": "train", **mean, "samples_per_s": rate})
+        summary = {k: records[-1][k] if k in LAST_VALUE_METRICS else float(np.mean([r[k] for r in records]))
+                   for k in records[0]}
+        self.run.log({"step": step, "split": "train", **summary, "samples_per_s": rate})
         self.bar.update(len(records))
         self.bar.set_postfix(loss=f"{records[-1]['loss']:.3f}", samples_s=f"{rate:,.0f}")
 
 
+def _finished_results(run: run_files.RunDir, cfg: Config) -> dict:
+    """A finished run's results, from ``results.json`` and the final params; checkpoints untouched.
+
+    A changed scoring config (eval.*, data.eval_*) re-scores the final params."""
+    results = run.results()
+    saved = run.config
+
+    def scored_by(c: Config) -> tuple:  # what the run's own scores depend on (baselines are scored apart)
+        return dataclasses.replace(c.eval, baselines=()), c.data.eval_splits, c.data.eval_seed
+
+    scoring_same = scored_by(saved) == scored_by(cfg)
+    if not scoring_same or "splits" not in results:
+        results["splits"] = scoring.evaluate_variables(run.load_variables(), cfg, distributed.make_mesh(),
+                                                       scoring.open_eval_stores(cfg))
+        run.write_config(cfg)
+        run.write_results(results)
+    print(f"{cfg.train.name}: already finished ({run.path}); reporting its saved results", flush=True)
+    return results
+
+
 def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
-    """Train ``cfg`` into its run directory, evaluate on every eval split, return results."""
-    run = run_files.RunDir.create(Path(cfg.train.run_dir) / cfg.train.name, cfg)
+    """Train ``cfg`` into its run directory, evaluate on every eval split, return results.
+
+    Stopped early by ``train.stop_after``, the result has ``stopped_at`` and no ``splits``.
+    """
+    run = check_run_dir(cfg)
+    if run.finished:
+        return _finished_results(run, cfg)
     data = open_datasets(cfg)
     mesh = distributed.make_mesh()
     local_batch = distributed.check_batch_size(cfg.train.batch_size, mesh)
@@ -213,29 +238,27 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
         data.train, cfg.sampler, seed=cfg.train.seed, batch_size=local_batch,
         trajectories=data.train_trajectories,
         process_index=jax.process_index(), process_count=jax.process_count(),
+        num_workers=cfg.data.num_workers, **scoring.pixel_kwargs(cfg, data.train),
     )
     num_goals = pipeline.num_usable_goals(data.train, cfg.sampler, data.train_trajectories)
     steps = total_steps(cfg, num_goals)
     tx = optim.make_optimizer(cfg.optim, steps)
-    key = jax.random.key(cfg.train.seed)
-    init_key, step_key = jax.random.split(key)
-
     iterator = iter(train_ds)
-    example = pipeline.example_batch(data.train, cfg.sampler, local_batch)
-    # Eager init, then replicate: jitting init costs seconds of compile for a one-off computation.
-    state = jax.device_put(create_train_state(init_key, example, cfg.model, tx), repl)
+    example = pipeline.example_batch(data.train, cfg.sampler, local_batch, **scoring.pixel_kwargs(cfg, data.train))
     ckpt = checkpointing.Checkpointer(run.path / "checkpoints")
-    state, iterator = ckpt.restore_latest(state, iterator, cfg)
+    try:
+        with one_off_setup():
+            init_key, step_key = jax.random.split(jax.random.key(cfg.train.seed))
+            # Eager init, then replicate: jitting init costs seconds of compile for a one-off computation.
+            state = jax.device_put(create_train_state(init_key, example, cfg.model, tx), repl)
+            state, iterator = ckpt.restore_latest(state, iterator, cfg)
+    except BaseException:
+        ckpt.close()
+        raise
     start = int(jax.device_get(state.step))
+    run.write_config(cfg)  # the command is accepted: record what runs
 
-    step_fn = jax.jit(
-        functools.partial(train_step, cfg=cfg, tx=tx),
-        in_shardings=(repl, data_sharding, repl),
-        out_shardings=(repl, repl),
-        donate_argnums=(0,),
-    )
-    compiled = step_fn.lower(state, distributed.to_global(example, data_sharding), step_key).compile()
-
+    compiled = compile_train_step(cfg, tx, mesh, state, example, step_key)
     show = cfg.train.progress if progress is None else progress
     log = _TrainLog(run, cfg.train.batch_size, run_files.progress_bar(
         total=steps, initial=start, enabled=show, desc=cfg.train.name), start)
@@ -243,32 +266,40 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
         data.train, cfg.sampler, seed=cfg.data.eval_seed, trajectories=data.val_trajectories
     ) if len(data.val_trajectories) else None
 
+    def validate(step: int) -> dict:
+        res = _evaluate(state, cfg, mesh, data.train, val_set)
+        run.log({"step": step, "split": "val", **scoring.headline(res)})
+        return res
+
     end = min(steps, cfg.train.stop_after) if cfg.train.stop_after > 0 else steps
-    for step in range(start, end):
-        batch = distributed.to_global(next(iterator), data_sharding)
-        state, m = compiled(state, batch, step_key)
-        log.pending.append(m)  # device arrays: read back only at log boundaries, the loop never blocks
-        done = step + 1
-        if done % cfg.train.log_every == 0 or done == end:
-            log.flush(done)
-        if val_set is not None and cfg.train.eval_every and done % cfg.train.eval_every == 0 and done < steps:
-            run.log({"step": done, "split": "val", **_flat_exact(_evaluate(state, cfg, mesh, data.train, val_set))})
-        if cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0 and done < steps:
-            ckpt.save(done, state, iterator, cfg)
-    log.bar.close()
-    ckpt.save(end, state, iterator, cfg)
-    ckpt.close()
+    try:
+        for step in range(start, end):
+            state, m = compiled(state, distributed.to_global(next(iterator), data_sharding), step_key)
+            log.pending.append(m)
+            done = step + 1
+            if done % cfg.train.log_every == 0 or done == end:
+                log.flush(done)
+            if val_set is not None and cfg.train.eval_every and done % cfg.train.eval_every == 0 and done < steps:
+                validate(done)
+            if cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0 and done < steps:
+                log.check(done)
+                ckpt.save(done, state, iterator, cfg)
+        log.check(end)
+        ckpt.save(end, state, iterator, cfg)
+    finally:
+        log.bar.close()
+        ckpt.close()  # waits for a save in flight, so an error never leaves half a checkpoint
     if end < steps:
-        print(f"stopped at step {end} of {steps} (train.stop_after); run again to resume", flush=True)
+        print(f"{cfg.train.name}: stopped at step {end} of {steps} (train.stop_after={cfg.train.stop_after}); "
+              "run the same command without train.stop_after (or with a larger one) to resume", flush=True)
         return {"name": cfg.train.name, "stopped_at": end, "steps": steps}
 
     variables = {"params": state.params, "batch_stats": state.batch_stats}
     results: dict[str, Any] = {"name": cfg.train.name, "steps": steps, "train_goals": num_goals,
                                "resumed_from": start, "num_params": policy.count_params(state.params)}
     if val_set is not None:
-        results["val"] = _evaluate(state, cfg, mesh, data.train, val_set)
-        run.log({"step": steps, "split": "val", **_flat_exact(results["val"])})
-    results["splits"] = evaluate_variables(variables, cfg, mesh, data.eval_stores)
+        results["val"] = validate(steps)
+    results["splits"] = scoring.evaluate_variables(variables, cfg, mesh, data.eval_stores)
     results["params_sha256"] = run.save_params(variables)
     run.write_results(results)
     return results
@@ -276,21 +307,4 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
 
 def _evaluate(state: TrainState, cfg: Config, mesh, store: FeatureStore, eval_set) -> dict:
     variables = {"params": state.params, "batch_stats": state.batch_stats}
-    batches = pipeline.eval_batches(store, eval_set, cfg.sampler, cfg.eval.batch_size)
-    return score(collect_predictions(policy_predictor(variables, cfg, mesh), batches), cfg.eval.official_batch_size)
-
-
-def _flat_exact(res: dict) -> dict:
-    return {k: v for k, v in res["exact"].items() if k in ("AOE", "MAOE", "ADE", "MADE", "arrival_acc", "WF")}
-
-
-def evaluate_variables(variables: dict, cfg: Config, mesh, eval_stores: dict[str, tuple[FeatureStore, Path]]) -> dict:
-    predictor = policy_predictor(variables, cfg, mesh)
-    return {split: evaluate_predictor(predictor, store, store_dir, cfg) for split, (store, store_dir) in eval_stores.items()}
-
-
-def evaluate_predictor(predictor: Predictor, store: FeatureStore, store_dir: Path, cfg: Config) -> dict:
-    eval_set = pipeline.ensure_eval_set(store, store_dir, cfg.sampler, seed=cfg.data.eval_seed,
-                                        samples_per_goal=cfg.eval.samples_per_goal)
-    batches = pipeline.eval_batches(store, eval_set, cfg.sampler, cfg.eval.batch_size)
-    return score(collect_predictions(predictor, batches), cfg.eval.official_batch_size)
+    return scoring.score_eval_set(policy_predictor(variables, cfg, mesh), store, eval_set, cfg)

@@ -1,4 +1,4 @@
-"""SPEC 5 losses, each a ``Batch.weight``-weighted mean over samples.
+"""The training losses (docs/REFERENCE.md, 'Losses'), each a ``Batch.weight``-weighted mean over samples.
 
 Every term is first reduced per sample (mean over its own elements), then averaged over the
 batch with the sample weights, so padding rows (weight 0) contribute nothing and, with all
@@ -19,7 +19,8 @@ Terms (names are the keys of the returned dict):
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp

@@ -18,13 +18,21 @@ from typing import Any
 
 import jax
 import numpy as np
+import yaml
 from flax import traverse_util
 from safetensors.numpy import load_file, save_file
 
 from urbannav_jax import atomic
 from urbannav_jax import config as config_lib
+from urbannav_jax.errors import UserError
 
 PARAMS_FILE = "params.safetensors"
+RESULTS_FILE = "results.json"
+CONFIG_FILE = "config.yaml"
+
+
+class ParamsFileError(UserError, ValueError):
+    """A run's params file that exists but cannot be read."""
 
 
 def flatten_variables(variables: dict) -> dict[str, np.ndarray]:
@@ -50,16 +58,30 @@ class RunDir:
     def __init__(self, path: Path):
         self.path = Path(path)
 
-    @classmethod
-    def create(cls, path: Path, cfg: config_lib.Config) -> "RunDir":
-        run = cls(path)
-        run.path.mkdir(parents=True, exist_ok=True)
-        atomic.write_text(run.path / "config.yaml", config_lib.dump_yaml(cfg))
-        return run
+    def write_config(self, cfg: config_lib.Config) -> None:
+        """Record the resolved config. Called only once the resume check has passed and training
+        is about to start, so a rejected command leaves an existing run directory untouched."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        atomic.write_text(self.path / CONFIG_FILE, config_lib.dump_yaml(cfg))
 
     @property
     def config(self) -> config_lib.Config:
-        return config_lib.load_config(self.path / "config.yaml")
+        return config_lib.load_config(self.path / CONFIG_FILE)
+
+    @property
+    def finished(self) -> bool:
+        """The run wrote its final params and results: it is scored from those, never from checkpoints."""
+        return (self.path / PARAMS_FILE).is_file() and (self.path / RESULTS_FILE).is_file()
+
+    def config_changes(self, cfg: config_lib.Config) -> list[str]:
+        """Non-resumable keys in which ``cfg`` differs from the recorded config (none for a new run)."""
+        from urbannav_jax.training.checkpointing import config_changes
+
+        path = self.path / CONFIG_FILE
+        if not path.is_file():
+            return []
+        saved = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        return config_changes(saved, cfg)
 
     def log(self, record: dict[str, Any]) -> None:
         with open(self.path / "metrics.jsonl", "a", encoding="utf-8") as f:
@@ -77,13 +99,18 @@ class RunDir:
         path = self.path / PARAMS_FILE
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no final params; did the run finish?")
-        return unflatten_variables(load_file(str(path)))
+        try:
+            flat = load_file(str(path))
+        except Exception as e:  # safetensors' own error names neither the file nor the fix
+            raise ParamsFileError(f"{path}: not a readable safetensors file ({e}): the final "
+                                  "params were cut short or overwritten") from None
+        return unflatten_variables(flat)
 
     def write_results(self, results: dict) -> None:
-        atomic.write_text(self.path / "results.json", json.dumps(results, indent=2, allow_nan=True))
+        atomic.write_text(self.path / RESULTS_FILE, json.dumps(results, indent=2, allow_nan=True))
 
     def results(self) -> dict:
-        path = self.path / "results.json"
+        path = self.path / RESULTS_FILE
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no results; did the run finish?")
         return json.loads(path.read_text())
