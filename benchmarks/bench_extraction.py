@@ -1,7 +1,17 @@
-"""Feature-extraction throughput: the Flax DINOv2 encoder vs transformers' PyTorch model.
+"""Feature-extraction throughput: the Flax DINOv2 encoder vs transformers' PyTorch model, and the
+whole ``urbannav_jax.extract`` pipeline.
 
     python -m benchmarks.bench_extraction                       # from the repo root; DINOv2-S/14, 224 px, batch 32
     python -m benchmarks.bench_extraction --batch-size 64 --runs 7
+    python -m benchmarks.bench_extraction --pipeline            # JPEGs -> store, frames/s of extract()
+    python -m benchmarks.bench_extraction --pipeline --frames 224 --trajectories 6 --frames-per-trajectory 40
+
+``--pipeline``: an official-layout dataset of 360x640 JPEG frames (tests/official_fixtures.py)
+and a small random DINOv2 (``--hidden``, ``--layers``, ``--heads``; tests/tiny_checkpoints.py)
+go through ``extract()`` with the default 350x630 crop: validation, Grain decoding, the sharded
+encoder, the work directory and the store. The first extraction compiles and is not timed; each
+figure is one later extraction (``--restart``) of the whole split, its encoding phase timed as
+``SplitResult.frames_per_s`` reports it (the best and median of ``--runs``).
 
 Random weights in a DINOv2-S/14 sized model (hidden 384, 12 layers, 6 heads, patch 14,
 position embeddings for 518 px as the released checkpoints, so both sides resample them), saved
@@ -21,11 +31,14 @@ scaled_dot_product_attention, while the dense layers run faster than torch's.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
 
@@ -56,6 +69,39 @@ def timed_interleaved(contenders: dict[str, Callable[[], object]], frames_per_ca
     return rates
 
 
+def bench_pipeline(args: argparse.Namespace) -> None:
+    """frames/s of ``extract()`` from JPEGs to a finished store (see the module docstring)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from official_fixtures import make_official_dataset
+    from tiny_checkpoints import write_tiny_clip_text, write_tiny_dinov2
+
+    from urbannav_jax import extract as ex
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        fx = make_official_dataset(root / "ds", n_traj=args.trajectories, n_frames=args.frames_per_trajectory,
+                                   seed=0, image_size=(360, 640))
+        options = ex.ExtractOptions(
+            data_dir=fx.data_dir, splits={"train": fx.split_files["train"]},
+            text_encoder=write_tiny_clip_text(root / "clip"),
+            vision_encoder=write_tiny_dinov2(root / "dino", hidden=args.hidden, layers=args.layers, heads=args.heads),
+            out=root / "out", batch_size=args.batch_size, workers=args.workers, progress=False, restart=True,
+            **({"frame_size": args.frames} if args.frames else {}))
+        encoders = ex.load_encoders(options)
+        n = fx.n_frames * args.trajectories
+        print(f"extract(): {args.trajectories} trajectories x {fx.n_frames} frames of 360x640 JPEG, crop 350x630, "
+              f"DINOv2 hidden {args.hidden}, {args.layers} layers, batch {encoders.vision.batch_size}, "
+              f"{args.workers} workers, frames {args.frames or 'no'}; jax {jax.__version__}, {os.cpu_count()} CPUs")
+        ex.extract(options, encoders=encoders, log=lambda _: None)  # compiles
+        rates = []
+        for _ in range(args.runs):
+            (result,) = ex.extract(dataclasses.replace(options), encoders=encoders, log=lambda _: None).values()
+            assert result.frames_encoded == n, (result.frames_encoded, n)
+            rates.append(result.frames_per_s)
+        print(f"pipeline: best {max(rates):.1f} frames/s, median {statistics.median(rates):.1f} "
+              f"(min {min(rates):.1f}) over {args.runs} runs of {n} frames")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch-size", type=int, default=32)
@@ -65,7 +111,15 @@ def main() -> None:
     ap.add_argument("--hidden", type=int, default=384)
     ap.add_argument("--layers", type=int, default=12)
     ap.add_argument("--heads", type=int, default=6)
+    ap.add_argument("--pipeline", action="store_true", help="time extract() end to end instead (see above)")
+    ap.add_argument("--trajectories", type=int, default=4, help="--pipeline: trajectories in the split")
+    ap.add_argument("--frames-per-trajectory", type=int, default=32, help="--pipeline: frames per trajectory")
+    ap.add_argument("--workers", type=int, default=2, help="--pipeline: decoding threads")
+    ap.add_argument("--frames", type=int, default=None, help="--pipeline: also store SxS pixels (extract --frames)")
     args = ap.parse_args()
+    if args.pipeline:
+        bench_pipeline(args)
+        return
 
     import torch
     from transformers import Dinov2Config, Dinov2Model

@@ -1,4 +1,4 @@
-"""Extraction of an official-layout dataset into feature stores (issue 3 sections 3 and 5).
+"""Extraction of an official-layout dataset into feature stores, resumable, with or without pixels.
 
 Tiny random checkpoints written with NumPy (tests/tiny_checkpoints.py), so everything but the
 transformers cross-check runs without torch. The encoders are loaded once per module: every
@@ -22,9 +22,11 @@ os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
 
 from official_fixtures import make_official_dataset
 from tiny_checkpoints import write_tiny_clip_text, write_tiny_dinov2
+
 from urbannav_jax import extract as ex
 from urbannav_jax.data.store import MANIFEST, FeatureStore
 from urbannav_jax.encoders import ImagePreprocess, load_text_encoder, load_vision_encoder
+from urbannav_jax.extract.cli import options_from_args
 from urbannav_jax.official.layout import Kind, read_trajectory
 from urbannav_jax.official.validate import ValidationError
 
@@ -162,6 +164,46 @@ def test_an_interrupted_extraction_resumes_to_an_identical_store(env, tmp_path):
         ex.extract(_with(options, allow_missing_frames=True), encoders=env["encoders"], log=lambda _: None)
 
 
+def test_frames_resume_to_an_identical_store_holding_the_decoded_jpegs(env, tmp_path):
+    """--frames 224: pixels are resumable like the features; the store holds the authors' current
+    frame of each decoded JPEG: their 350x630-of-360x640 centre crop (233x315 of a 240x320 frame)
+    squashed to 224x224 with INTER_AREA."""
+    size = 224
+    small = make_official_dataset(tmp_path / "ds", n_traj=4, n_frames=12, seed=7, image_size=(240, 320))
+    options = _with(env["options"], data_dir=small.data_dir, splits={"train": small.split_files["train"]},
+                    out=tmp_path / "whole", frame_size=size)
+    (whole,) = ex.extract(options, encoders=env["encoders"], log=lambda _: None).values()
+
+    halves = _with(options, out=tmp_path / "halves")
+    finished: list[str] = []
+
+    def stop_halfway(traj_id: str) -> None:
+        finished.append(traj_id)
+        if len(finished) == 2:
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        ex.extract(halves, encoders=env["encoders"], on_trajectory_done=stop_halfway, log=lambda _: None)
+    traj_dir = halves.out / ".train.extract" / "traj"
+    assert sorted(p.name for p in traj_dir.glob("*.frames.npy")) == sorted(f"{t}.frames.npy" for t in finished)
+    with pytest.raises(ex.ExtractError, match=r"other parameters \(frame_size: 224 -> None"):
+        ex.extract(_with(halves, frame_size=None), encoders=env["encoders"], log=lambda _: None)
+    (resumed,) = ex.extract(halves, encoders=env["encoders"], log=lambda _: None).values()
+    assert resumed.resumed_trajectories == 2 and resumed.frames_encoded < whole.frames_encoded
+
+    manifest = lambda out: json.loads((out / "train" / MANIFEST).read_text())
+    assert manifest(halves.out) == manifest(options.out) and manifest(options.out)["frame_size"] == size
+    store = resumed.store
+    assert store.has_frames and store.frame_size == size
+    for i, traj_id in enumerate(small.traj_ids):
+        rgb = _rgb_frames(small.data_dir / traj_id, small.n_frames)
+        want = np.stack([cv2.resize(f[4:237, 2:317], (size, size), interpolation=cv2.INTER_AREA) for f in rgb])
+        np.testing.assert_array_equal(store.frame_pixels(i, range(small.n_frames)), want)
+    args = options_from_args(["--data", "d", "--split", "a=b", "--text-encoder", "t", "--vision-encoder", "v",
+                              "--out", "o", "--frames", str(size)], ex.build_parser())
+    assert args.frame_size == size
+
+
 # ----------------------------------------------------------------------------- faults
 
 
@@ -246,7 +288,7 @@ def test_tiny_checkpoints_load_in_transformers(env):
 
 @pytest.mark.slow
 def test_extracted_stores_train_and_evaluate_through_train_py(env, tmp_path):
-    """Issue 3 section 5: official layout -> extract -> stores -> a few steps of train.py -> tables."""
+    """Official layout -> extract -> stores -> a few steps of train.py -> tables."""
     from urbannav_jax.cli import train_main
 
     out = env["options"].out

@@ -6,18 +6,19 @@ compiles once per input shape, not once per ragged tail.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any, TypeVar
 
 import flax.linen as nn
-from flax import traverse_util
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import traverse_util
 
 from urbannav_jax.encoders.hf_checkpoint import CheckpointError
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+T = TypeVar("T")
 
 
 def parse_dtype(dtype: str) -> Any:
@@ -49,16 +50,17 @@ class FrozenParams:
     on GPUs the default would use TF32 and miss the 1e-4 parity with the PyTorch reference.
     """
 
-    def __init__(self, params: dict, dtype: Any):
+    def __init__(self, params: dict, dtype: Any, sharding: jax.sharding.Sharding | None = None):
         self.dtype = dtype
         self._host = jax.tree.map(lambda a: np.asarray(a).astype(dtype), params)
         self._device: dict | None = None
+        self._sharding = sharding  # e.g. replicated over a data-parallel mesh; None: the default device
         self._precision = "highest" if dtype == jnp.float32 else None
 
     @property
     def params(self) -> dict:
         if self._device is None:
-            self._device, self._host = jax.device_put(self._host), None
+            self._device, self._host = jax.device_put(self._host, self._sharding), None
         return self._device
 
     def jit(self, fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -89,23 +91,36 @@ def run_batched(
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if len(inputs) == 0:
         raise ValueError("no inputs to encode")
-    done: list[tuple[np.ndarray | None, ...]] = []
-    pending: tuple[Any, int] | None = None
-    for start in range(0, len(inputs), batch_size):
-        chunk = inputs[start : start + batch_size]
-        if prepare is not None:
-            chunk = prepare(chunk)
-        n = len(chunk)
-        if n < batch_size:
-            chunk = np.concatenate([chunk, np.zeros((batch_size - n, *chunk.shape[1:]), chunk.dtype)])
-        out = fn(chunk)  # dispatched asynchronously
-        # Fetch the previous batch only now: the device runs one batch while the host prepares
-        # the next, and at most two batches of outputs live on the device.
-        if pending is not None:
-            done.append(_to_host(*pending))
-        pending = (out, n)
-    done.append(_to_host(*pending))
+
+    def padded_batches() -> Iterator[tuple[np.ndarray, int]]:
+        for start in range(0, len(inputs), batch_size):
+            chunk = inputs[start : start + batch_size]
+            if prepare is not None:
+                chunk = prepare(chunk)
+            n = len(chunk)
+            if n < batch_size:
+                chunk = np.concatenate([chunk, np.zeros((batch_size - n, *chunk.shape[1:]), chunk.dtype)])
+            yield chunk, n
+
+    done = [_to_host(out, n) for out, n in dispatch_ahead(fn, padded_batches())]
     return tuple(None if parts[0] is None else np.concatenate(parts) for parts in zip(*done))
+
+
+def dispatch_ahead(fn: Callable[[Any], Any], batches: Iterable[tuple[Any, T]]) -> Iterator[tuple[Any, T]]:
+    """``(fn(x), tag)`` for each ``(x, tag)`` of ``batches``, each yielded once the next batch is dispatched.
+
+    ``fn`` dispatches asynchronously, so the device runs batch i while the host prepares batch
+    i + 1 (drawing it from ``batches``) and the caller fetches batch i - 1: at most two batches
+    of outputs live on the device.
+    """
+    pending: tuple[Any, T] | None = None
+    for x, tag in batches:
+        out = fn(x)
+        if pending is not None:
+            yield pending
+        pending = (out, tag)
+    if pending is not None:
+        yield pending
 
 
 def _to_host(out: tuple[Any, ...], n: int) -> tuple[np.ndarray | None, ...]:
