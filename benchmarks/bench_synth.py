@@ -5,7 +5,7 @@
     python benchmarks/bench_synth.py synth.walks_per_city=96   # dotted overrides (synth.* only)
 
 Budget: the default config builds in <= 60 s on the project's 2-core CPU.
-Statistics over the sampler's start windows (SPEC 3) of the first ``--diagnose`` train walks:
+Statistics over the sampler's start windows (docs/REFERENCE.md, "Sampler") of the first ``--diagnose`` train walks:
 the share whose 8 future waypoints turn by more than 45 degrees, how often such a turn bends
 towards the goal landmark's side, and how often the goal is visible in the 8 observed frames.
 """

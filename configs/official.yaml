@@ -1,4 +1,4 @@
-# The authors' configuration (SPEC 4 and 7) at official dims: the paper's FiLM model,
+# The authors' configuration at official dims (docs/REFERENCE.md, "Training recipe"): the paper's FiLM model,
 # attn_dim 1024, 4 pre-norm layers, 8 heads, DINOv2-L/14 (1024-d) and CLIP ViT-B/32 (512-d)
 # features, AdamW 1e-4 / wd 1e-2, batch 16 per GPU, 100 epochs, seed 0.
 #

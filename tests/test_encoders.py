@@ -1,4 +1,4 @@
-"""Flax encoders vs transformers' PyTorch models on tiny random checkpoints (issue 3).
+"""Flax encoders vs transformers' PyTorch models on tiny random checkpoints.
 
 Every checkpoint is written by ``save_pretrained`` into a temporary directory, so the loaders
 read exactly the on-disk layout transformers produces. Tests that need torch skip without it;

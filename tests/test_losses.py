@@ -1,4 +1,4 @@
-"""SPEC 5 losses against the authors' formulas written out in NumPy, masking, and sweeps."""
+"""The losses (docs/REFERENCE.md, "Losses") against the authors' formulas written out in NumPy, masking, and sweeps."""
 
 from __future__ import annotations
 

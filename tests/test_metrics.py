@@ -1,4 +1,4 @@
-"""SPEC 6 metrics: hand-computed values for every key, both modes, their quirks and validation."""
+"""The metrics (docs/REFERENCE.md, "Metrics"): hand-computed values for every key, both modes, quirks, validation."""
 
 import math
 import subprocess

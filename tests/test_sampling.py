@@ -1,4 +1,4 @@
-"""The authors' sampler (SPEC 3) against hand-computed expectations."""
+"""The authors' sampler (docs/REFERENCE.md, "Sampler") against hand-computed expectations."""
 
 import dataclasses
 

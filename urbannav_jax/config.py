@@ -1,6 +1,6 @@
 """The one config system: typed dataclasses, YAML files, dotted ``key=value`` overrides.
 
-Dataclass defaults are the authors' values (SPEC sections 3, 5 and 7) wherever the authors
+Dataclass defaults are the authors' values (see docs/REFERENCE.md) wherever the authors
 have one; a YAML file under ``configs/`` overrides a subset and documents how to launch it.
 Every key is validated: an unknown key or a value of the wrong type is an error that names
 the key, the source (file or command line) and what was expected.
@@ -93,7 +93,7 @@ class SynthConfig:
 
 @dataclass(frozen=True)
 class SamplerConfig:
-    """SPEC section 3, the authors' sampler."""
+    """The authors' sampler (docs/REFERENCE.md, "Sampler")."""
 
     context: int = 8
     pred: int = 8
@@ -138,7 +138,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """SPEC section 5. Defaults: the authors' code and training config."""
+    """The losses (docs/REFERENCE.md, "Losses"). Defaults: the authors' code and training config."""
 
     w_reg: float = 1.0
     w_ori: float = 5.0

@@ -1,4 +1,4 @@
-"""Offline trajectory metrics (SPEC section 6). NumPy and the standard library only.
+"""Offline trajectory metrics (docs/REFERENCE.md, "Metrics"). NumPy and the standard library only.
 
 Two evaluator modes:
 
@@ -167,7 +167,7 @@ def discrete_frechet(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
 
 def to_metres(waypoints_steps: np.ndarray, step_scale: np.ndarray) -> np.ndarray:
     """Waypoints ``(N, H, 2)`` in step units -> metres, times each sample's ``step_scale (N,)``
-    (metres per 1 Hz step, SPEC 3). Metrics of the converted arrays are then in metres."""
+    (metres per 1 Hz step, docs/REFERENCE.md, "Sampler"). Metrics of the converted arrays are then in metres."""
     w = np.asarray(waypoints_steps)
     s = np.asarray(step_scale)
     if w.ndim != 3 or w.shape[-1] != 2:
@@ -230,7 +230,7 @@ def trajectory_metrics(
     weights: np.ndarray | None = None,
     nonfinite: NonFinite | None = None,
 ) -> dict[str, float]:
-    """SPEC 6 metrics of predicted vs. ground-truth waypoints (see the module docstring).
+    """The benchmark metrics of predicted vs. ground-truth waypoints (see the module docstring).
 
     Args:
       pred, gt: ``(N, H, 2)`` egocentric waypoints in the same units. ``gt`` must be finite.

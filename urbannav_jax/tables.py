@@ -6,7 +6,7 @@ Table 3 (ablation, test-unseen): variants with FiLM / Hallucination checkmark co
 Inputs are the ``dict[str, float]`` that :func:`urbannav_jax.metrics.trajectory_metrics` returns;
 only AOE, MAOE, ADE and MADE are read, a missing or NaN value prints as a gap ("–" in Markdown,
 "--" in LaTeX, empty in CSV). Numbers have 2 decimals. With ``include_published=True`` the
-published anchors (docs/REFERENCE.md, 'Published results') follow the measured rows, each method
+published anchors (docs/REFERENCE.md, 'Published numbers') follow the measured rows, each method
 named "<name> (published)"; a ``caption`` (the metric mode, what the anchors are) goes under the
 Markdown and into a LaTeX ``table`` float.
 The LaTeX needs ``\\usepackage{amssymb}`` for ``\\checkmark`` (Table 3 only).
@@ -34,7 +34,7 @@ def _m(aoe: float, maoe: float, ade: float, made: float) -> dict[str, float]:
     return dict(zip(METRICS, (aoe, maoe, ade, made)))
 
 
-# UrbanNav paper (AAAI 2026, arXiv 2512.09607), Tables 1 and 3 (docs/REFERENCE.md, 'Published results').
+# UrbanNav paper (AAAI 2026, arXiv 2512.09607), Tables 1 and 3 (docs/REFERENCE.md, 'Published numbers').
 PUBLISHED_TABLE1: dict[str, dict[str, dict[str, float]]] = {
     "NoMaD + CLIP": {"test_seen": _m(22.85, 39.10, 3.61, 6.89), "test_unseen": _m(22.77, 39.12, 3.65, 6.96)},
     "ViNT + CLIP": {"test_seen": _m(13.37, 19.58, 1.32, 2.37), "test_unseen": _m(13.69, 20.08, 1.39, 2.50)},

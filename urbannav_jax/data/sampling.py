@@ -1,4 +1,4 @@
-"""SPEC section 3: the authors' sampler (CASIA-IVA-Lab/UrbanNav utils/urbannav_dataset.py).
+"""The authors' sampler (CASIA-IVA-Lab/UrbanNav utils/urbannav_dataset.py; docs/REFERENCE.md, "Sampler").
 
 Split in two so an evaluation set can be drawn once and stored:
   * ``draw_specs`` / ``draw_spec`` hold all the sampler's randomness except the input noise:
@@ -89,7 +89,7 @@ def usable_goals(store: FeatureStore, cfg: SamplerConfig,
 
 def draw_specs(store: FeatureStore, goal_indices: np.ndarray, rng: np.random.Generator,
                cfg: SamplerConfig) -> SampleSpecs:
-    """Draw one sample spec per goal row, vectorised (SPEC 3 steps 1-3).
+    """Draw one sample spec per goal row, vectorised (docs/REFERENCE.md, "Sampler", per-sample steps 1-3).
 
     1. one of the goal's instructions, uniformly;
     2. ``arrived = distance < arrived_threshold and U < arrived_prob``;
@@ -135,7 +135,7 @@ def draw_spec(store: FeatureStore, goal_index: int, rng: np.random.Generator,
 
 def build_sample(store: FeatureStore, spec: SampleSpec, noise_rng: np.random.Generator | None,
                  cfg: SamplerConfig) -> dict[str, np.ndarray]:
-    """Arrays of one sample (SPEC 3 steps 4-5); the keys are ``batch.SAMPLE_FIELDS``.
+    """Arrays of one sample (docs/REFERENCE.md, "Sampler", per-sample steps 4-6); the keys are ``batch.SAMPLE_FIELDS``.
 
     obs (T, D_v) / future (H, D_v) float16 features of frames s..s+T-1 / s+T..s+T+H-1;
     text (D_t,) float16; past (T, 2), waypoints (H, 2) float32 [x, z] in the frame of the current

@@ -157,7 +157,7 @@ def _le(dtype: str) -> np.dtype:
 def valid_prefix_len(poses_1hz: np.ndarray) -> int:
     """Rows before the first row holding a NaN (or another non-finite value).
 
-    SPEC 2: the authors mean to truncate at the first NaN; their ``argmin`` over the mask drops
+    The authors mean to truncate at the first NaN; their ``argmin`` over the mask drops (docs/REFERENCE.md, "Sampler")
     any trajectory that holds one. Truncation is the intended behaviour and what the store keeps.
     An infinite value is treated like NaN: no step statistic survives it.
     """

@@ -1,4 +1,4 @@
-"""Frozen encoders in Flax, loaded from local Hugging Face checkpoint directories (issue 3).
+"""Frozen encoders in Flax, loaded from local Hugging Face checkpoint directories.
 
 ```python
 text = load_text_encoder("ckpt/clip-vit-base-patch32")          # CLIPModel or CLIPTextModelWithProjection

@@ -29,7 +29,7 @@ class ExtractOptions:
     text_encoder: Path  # CLIP checkpoint directory (with its tokenizer)
     vision_encoder: Path  # DINOv2 checkpoint directory
     out: Path  # stores go to <out>/<split>/
-    crop: tuple[int, int] = (350, 630)  # centre crop (h, w) after the resize (docs/REFERENCE.md, 'Frozen encoders')
+    crop: tuple[int, int] = (350, 630)  # centre crop (h, w) after the resize (docs/REFERENCE.md, 'Architecture')
     resize: tuple[int, int] | None = (360, 640)  # frames not of this size are resized first
     pool_grid: tuple[int, int] | None = None  # also store the patch tokens pooled to this grid
     batch_size: int = 64  # frames per device batch (rounded up to a multiple of the devices)

@@ -1,4 +1,4 @@
-"""Reader of the official UrbanNav dataset layout (SPEC section 2).
+"""Reader of the official UrbanNav dataset layout (docs/REFERENCE.md, "Dataset layout").
 
 One folder per trajectory, ``<youtube_id>_<clip:04d>``, holding
 
@@ -11,7 +11,7 @@ trajectory, the file and the line or field. :func:`inspect_trajectory` collects 
 (the validator reports them); :func:`read_trajectory` raises :class:`LayoutError` at the first
 error. Warnings (a NaN truncation, goals the truncation cuts off) never stop a read.
 
-Pose semantics (SPEC 3): the 1 Hz poses are ``poses[::pose_stride]``, truncated at the first row
+Pose semantics (docs/REFERENCE.md, "Sampler"): the 1 Hz poses are ``poses[::pose_stride]``, truncated at the first row
 holding a NaN in ``x .. qw`` (the time column is ignored, as in the authors' code). The authors
 meant this truncation, but their ``argmin`` drops any trajectory holding a NaN; here a NaN row is
 not a fault, the raw 5 Hz rows are kept as they are and :attr:`OfficialTrajectory.len_1hz` is

@@ -2,7 +2,7 @@
 
 ``optim.schedule="cosine"`` (default): linear warmup, then one cosine over the run's real number
 of steps. ``"authors_cosine"``: the authors' ``CosineAnnealingLR(T_max=epochs)`` stepped once per
-batch (docs/REFERENCE.md, 'Training'), so over a long run the learning rate oscillates: it falls
+batch (docs/REFERENCE.md, 'Training recipe'), so over a long run the learning rate oscillates: it falls
 to 0 at step T_max and is back at the peak at 2 * T_max. Torch computes it recursively (the
 chainable form); for eta_min = 0 that recursion equals the closed form
 ``0.5 * lr * (1 + cos(pi * t / T_max))`` at every step t, which is what is used here. It is kept
