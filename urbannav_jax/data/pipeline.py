@@ -29,6 +29,7 @@ from pathlib import Path
 import grain
 import numpy as np
 
+from urbannav_jax import atomic
 from urbannav_jax.config import DataConfig, SamplerConfig
 from urbannav_jax.data.batch import Batch, stack_samples
 from urbannav_jax.data.frames import FrameSource, frame_source
@@ -293,19 +294,11 @@ def eval_set_path(store_dir: str | os.PathLike, sampler_cfg: SamplerConfig, seed
 
 def save_eval_set(path: str | os.PathLike, eval_set: EvalSet) -> Path:
     """Write atomically (temp file, then rename)."""
-    path = Path(path)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     meta = {"seed": eval_set.seed, "key": eval_set.key, "fingerprint": eval_set.fingerprint}
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, meta=np.array(json.dumps(meta)), noise_seed=eval_set.noise_seed,
-                     **{k: getattr(eval_set.specs, k) for k in SampleSpecs._fields})
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    with atomic.replacing(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, meta=np.array(json.dumps(meta)), noise_seed=eval_set.noise_seed,
+                 **{k: getattr(eval_set.specs, k) for k in SampleSpecs._fields})
+    return Path(path)
 
 
 def load_eval_set(path: str | os.PathLike) -> EvalSet:

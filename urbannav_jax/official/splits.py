@@ -12,11 +12,11 @@ from __future__ import annotations
 import io
 import os
 import pickle
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Literal
 
+from urbannav_jax import atomic
 from urbannav_jax.errors import UserError
 from urbannav_jax.official.layout import is_valid_traj_id
 
@@ -110,13 +110,5 @@ def save_split(path: str | os.PathLike[str], ids: Iterable[str], *,
         payload = "".join(f"{i}\n" for i in ids).encode("utf-8")
     else:
         raise ValueError(f"format: expected 'pickle' or 'text', got {format!r}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.tmp-")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic.write_bytes(path, payload)
     return path

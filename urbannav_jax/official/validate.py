@@ -38,16 +38,23 @@ import functools
 import json
 import os
 import sys
-import tempfile
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from urbannav_jax.official.layout import (DEFAULT_POSE_STRIDE, Kind, LayoutError, Problem,
-                                          inspect_trajectory, is_valid_traj_id,
-                                          list_trajectory_ids, scan_frames)
+from urbannav_jax import atomic
+from urbannav_jax.official.layout import (
+    DEFAULT_POSE_STRIDE,
+    Kind,
+    LayoutError,
+    Problem,
+    inspect_trajectory,
+    is_valid_traj_id,
+    list_trajectory_ids,
+    scan_frames,
+)
 from urbannav_jax.official.splits import SplitFileError, load_split
 
 ImageCheck = Literal["header", "decode", "none"]
@@ -103,7 +110,7 @@ class ValidationReport:
             lines += [f"  {kind:<{width}} {n:6d}" for kind, n in counts["warnings"].items()]
         if self.bad:
             lines.append("skipped trajectories (first reason; all reasons in the JSON report):")
-            for traj_id, problems in list(self.bad.items())[:max_listed]:
+            for problems in list(self.bad.values())[:max_listed]:
                 more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
                 lines.append(f"  {problems[0]}{more}")
             if len(self.bad) > max_listed:
@@ -121,21 +128,9 @@ class ValidationReport:
         """Write ``path`` (JSON) and the summary beside it (``.txt``), each atomically."""
         path = Path(path)
         summary_path = path.with_suffix(".txt")
-        _atomic_write(path, json.dumps(self.to_dict(), indent=1) + "\n")
-        _atomic_write(summary_path, self.summary(max_listed=10**9) + "\n")
+        atomic.write_text(path, json.dumps(self.to_dict(), indent=1) + "\n")
+        atomic.write_text(summary_path, self.summary(max_listed=10**9) + "\n")
         return path, summary_path
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.tmp-")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # --------------------------------------------------------------------------- images

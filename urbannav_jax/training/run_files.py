@@ -90,9 +90,8 @@ class RunDir:
     def save_params(self, variables: dict) -> str:
         flat = flatten_variables(variables)
         digest = params_digest(flat)
-        tmp = self.path / f".{PARAMS_FILE}.tmp"
-        save_file(flat, str(tmp), metadata={"sha256": digest})
-        tmp.replace(self.path / PARAMS_FILE)
+        with atomic.replacing(self.path / PARAMS_FILE) as tmp:
+            save_file(flat, str(tmp), metadata={"sha256": digest})
         return digest
 
     def load_variables(self) -> dict:
