@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from urbannav_jax.models.layers import Linear
+
 
 def _quick_gelu(x: jax.Array) -> jax.Array:
     return x * jax.nn.sigmoid(1.702 * x)
@@ -33,18 +35,14 @@ ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
 }
 
 
-def _dot_general_f32_accumulate(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
-    # XLA:CPU runs a bf16 x bf16 -> bf16 dot about half as fast as one that accumulates into
-    # float32 (and the f32 accumulation is the more accurate); cast back to keep activations bf16.
-    del preferred_element_type
-    out = jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision, preferred_element_type=jnp.float32)
-    return out.astype(lhs.dtype)
+def dense(features: int, dtype: jnp.dtype, name: str, use_bias: bool = True) -> nn.Module:
+    """A dense layer computing in ``dtype``, low-precision dots accumulating in float32.
 
-
-def dense(features: int, dtype: jnp.dtype, name: str, use_bias: bool = True) -> nn.Dense:
-    """``nn.Dense`` computing in ``dtype``; low-precision dots accumulate in float32."""
-    dot = _dot_general_f32_accumulate if jnp.dtype(dtype).itemsize < 4 else None
-    return nn.Dense(features, use_bias=use_bias, dtype=dtype, dot_general=dot, name=name)
+    The policy's ``Linear`` (one dense implementation for the project); its params are
+    ``kernel`` (in, out) and ``bias``, the names ``nn.Dense`` and the checkpoint mapping use.
+    Its initialiser is never used here: encoder weights always come from a checkpoint.
+    """
+    return Linear(features, use_bias=use_bias, dtype=dtype, name=name)
 
 
 def layer_norm(eps: float, dtype: jnp.dtype, name: str) -> nn.LayerNorm:
