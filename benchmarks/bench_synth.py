@@ -39,7 +39,8 @@ def turn_statistics(trajectories, s_cfg: SamplerConfig) -> dict[str, float]:
         for ev in tr.events:
             if ev.t_g <= t + s_cfg.search_lower:
                 continue
-            lm_pose = np.concatenate([clip_frame_positions(tr.walk, tr.city.landmarks.xz[ev.landmark]), [[0.0, 0.0, 0.0, 1.0]]], axis=1)
+            lm_xz = clip_frame_positions(tr.walk, tr.city.landmarks.xz[ev.landmark])
+            lm_pose = np.concatenate([lm_xz, [[0.0, 0.0, 0.0, 1.0]]], axis=1)
             seen = landmark_visibility(tr.city, xz, yaw, np.array([ev.landmark]))[:, 0] > 0.5
             for start in range(max(ev.t_g - s_cfg.search_upper, t), ev.t_g - s_cfg.search_lower + 1):
                 s = start - t
@@ -77,7 +78,7 @@ def main(argv=None) -> None:
     if args.diagnose:
         trs = list(itertools.islice(generate_split("train", cfg), args.diagnose))
         stats = turn_statistics(trs, SamplerConfig())
-        print("sampler windows of %d train walks: " % len(trs)
+        print(f"sampler windows of {len(trs)} train walks: "
               + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in stats.items()))
 
 

@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
 from urbannav_jax import config as config_lib
 from urbannav_jax.data import pipeline
@@ -78,7 +77,8 @@ def main() -> None:
         rates["loader only"].append(run_loader_only())
         state, r = run_loop(state)
         rates["loop (loader + step)"].append(r)
-    print(f"small config, batch {cfg.train.batch_size}, {jax.device_count()} device(s), {args.steps} steps x {args.repeats}")
+    print(f"small config, batch {cfg.train.batch_size}, {jax.device_count()} device(s), "
+          f"{args.steps} steps x {args.repeats}")
     for name, r in rates.items():
         print(f"  {name:<22} best {max(r):8,.0f} samples/s  (spread {min(r):,.0f}-{max(r):,.0f})")
 

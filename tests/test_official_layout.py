@@ -9,11 +9,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from official_fixtures import FAULTS, make_official_dataset
-from urbannav_jax.official.layout import (LABELS, TRAJ_DATA, Kind, LayoutError, frame_name,
-                                          list_trajectory_ids, parse_labels, parse_traj_data,
-                                          read_trajectory, scan_frames, truncated_length)
+
+from urbannav_jax.official.layout import (
+    LABELS,
+    TRAJ_DATA,
+    Kind,
+    LayoutError,
+    frame_name,
+    list_trajectory_ids,
+    parse_labels,
+    parse_traj_data,
+    read_trajectory,
+    scan_frames,
+    truncated_length,
+)
 from urbannav_jax.official.splits import SplitFileError, load_split, save_split
 from urbannav_jax.official.validate import ValidationError, main, validate_dataset
 
@@ -160,7 +170,7 @@ def test_label_unordered_bbox_is_a_warning(tmp_path):
 
 def test_label_duplicate_keys_are_errors(tmp_path):
     path = tmp_path / LABELS
-    path.write_text('{"0003": [%s], "0003": [%s]}' % (json.dumps(_ENTRY), json.dumps(_ENTRY)))
+    path.write_text(f'{{"0003": [{json.dumps(_ENTRY)}], "0003": [{json.dumps(_ENTRY)}]}}')
     _, problems = parse_labels(path, "v_0000")
     assert [(p.kind, p.where) for p in problems] == [(Kind.BAD_LABEL_STRUCTURE, "key '0003'")]
 

@@ -7,8 +7,14 @@ import pytest
 
 from urbannav_jax.config import SamplerConfig
 from urbannav_jax.data.geometry import poses_to_matrices, quat_to_matrix, relative_positions, step_scale
-from urbannav_jax.data.sampling import (SampleSpec, build_sample, draw_spec, draw_specs, usable_goals,
-                                        usable_trajectories)
+from urbannav_jax.data.sampling import (
+    SampleSpec,
+    build_sample,
+    draw_spec,
+    draw_specs,
+    usable_goals,
+    usable_trajectories,
+)
 from urbannav_jax.data.store import FeatureStore, StoreWriter, Target
 
 D_V, D_T, STRIDE, STEP = 3, 2, 5, 0.5

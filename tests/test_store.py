@@ -169,7 +169,7 @@ def test_exception_inside_writer_leaves_nothing(tmp_path):
     with pytest.raises(ZeroDivisionError):
         with StoreWriter(path, d_v=D_V, d_t=D_T) as w:
             w.add_trajectory("t", walk(5), frames(5, 0))
-            1 / 0
+            raise ZeroDivisionError  # any exception inside the writer
     assert list(tmp_path.iterdir()) == []
 
 

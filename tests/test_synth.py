@@ -11,8 +11,16 @@ import pytest
 from urbannav_jax.config import SamplerConfig, SynthConfig, to_dict
 from urbannav_jax.data.geometry import planar_relative
 from urbannav_jax.data.store import FeatureStore
-from urbannav_jax.synth import (ENCODERS, SPLITS, Encoders, build_benchmark, ensure_benchmark, generate_split,
-                                split_city, split_trajectory)
+from urbannav_jax.synth import (
+    ENCODERS,
+    SPLITS,
+    Encoders,
+    build_benchmark,
+    ensure_benchmark,
+    generate_split,
+    split_city,
+    split_trajectory,
+)
 from urbannav_jax.synth import city as city_mod
 from urbannav_jax.synth.build import validate
 from urbannav_jax.synth.render import IMAGE_H, IMAGE_W, REACH_BEARING, egocentric
@@ -114,7 +122,7 @@ def test_vo_noise_and_drift_perturb_positions_only():
 def test_labels_match_the_geometry(built, train):
     root, _ = built
     store = FeatureStore.open(root / "train")
-    for k, tr in enumerate(train):
+    for tr in train:
         xz, yaw = tr.walk.frames()
         lm = tr.city.landmarks
         assert tr.events, tr.traj_id
@@ -201,7 +209,8 @@ def test_turns_follow_the_goal_landmark(train):
         for ev in tr.events:
             if ev.t_g <= t + s_cfg.search_lower:
                 continue
-            lm_pose = np.concatenate([clip_frame_positions(tr.walk, tr.city.landmarks.xz[ev.landmark]), [[0.0, 0.0, 0.0, 1.0]]], axis=1)
+            lm_xz = clip_frame_positions(tr.walk, tr.city.landmarks.xz[ev.landmark])
+            lm_pose = np.concatenate([lm_xz, [[0.0, 0.0, 0.0, 1.0]]], axis=1)
             for start in range(max(ev.t_g - s_cfg.search_upper, t), ev.t_g - s_cfg.search_lower + 1):
                 s = start - t
                 cur = clean[s + t - 1]

@@ -13,9 +13,8 @@ import numpy as np
 import pytest
 
 try:  # the parity tests need torch; without it each one is skipped (and counted) on its own
-    import torch
-
     import authors_torch_models as authors
+    import torch
 except ModuleNotFoundError as e:
     if e.name != "torch":
         raise
@@ -31,7 +30,7 @@ A, D_T, LAYERS, HEADS, FF, C, P, DEC = 32, 24, 2, 2, 2, 8, 8, (64, 32)
 IMAGE, BLOCKS, CHANNELS, WIDTHS = 48, 2, 16, (16, 32)  # 48 px -> 6x6 blocks -> 2x2 x 32 = 128 features
 
 
-def build(fusion: str) -> "torch.nn.Module":
+def build(fusion: str) -> torch.nn.Module:
     torch.manual_seed(0)
     common = (A, D_T, A, LAYERS, HEADS, FF, C, P)  # D_v == attn_dim, as the authors' film requires
     if fusion == "film_image":

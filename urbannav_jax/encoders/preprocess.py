@@ -79,7 +79,8 @@ class ImagePreprocess:
         x = frames_u8.astype(jnp.float32) / 255.0
         # Explicit broadcast over the leading axes (the suite runs with rank promotion as an error).
         shape = (1,) * (x.ndim - 1) + (3,)
-        return (x - jnp.asarray(self.mean, jnp.float32).reshape(shape)) / jnp.asarray(self.std, jnp.float32).reshape(shape)
+        mean, std = (jnp.asarray(v, jnp.float32).reshape(shape) for v in (self.mean, self.std))
+        return (x - mean) / std
 
 
 def check_frames(frames: np.ndarray) -> np.ndarray:
