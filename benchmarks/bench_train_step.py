@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 
 from urbannav_jax import config as config_lib
 from urbannav_jax.data import pipeline
@@ -39,16 +40,18 @@ def main() -> None:
     example = pipeline.example_batch(data.train, cfg.sampler, bs)
     state = loop.create_train_state(jax.random.key(0), example, cfg.model, tx)
     state = jax.device_put(state, repl)
-    step = jax.jit(functools.partial(loop.train_step, cfg=cfg, tx=tx), in_shardings=(repl, dsh, repl),
+    # As the training loop runs it, but the batch is not donated: the step-only timing reuses one.
+    step = jax.jit(functools.partial(loop.train_step, cfg=cfg, tx=tx), in_shardings=(repl, dsh, repl, repl),
                    out_shardings=(repl, repl), donate_argnums=(0,))
     key = jax.random.key(1)
     batch = distributed.to_global(example, dsh)
-    compiled = step.lower(state, batch, key).compile()
+    quiet = jax.device_put(jnp.asarray(False), repl)  # a step between log boundaries: no param/update norms
+    compiled = step.lower(state, batch, key, quiet).compile()
 
     def run_step_only(state):
         t = time.perf_counter()
         for _ in range(args.steps):
-            state, m = compiled(state, batch, key)
+            state, m = compiled(state, batch, key, quiet)
         jax.block_until_ready(m)
         return state, args.steps * cfg.train.batch_size / (time.perf_counter() - t)
 
@@ -57,7 +60,7 @@ def main() -> None:
                                          trajectories=data.train_trajectories))
         t = time.perf_counter()
         for _ in range(args.steps):
-            state, m = compiled(state, distributed.to_global(next(it), dsh), key)
+            state, m = compiled(state, distributed.to_global(next(it), dsh), key, quiet)
         jax.block_until_ready(m)
         return state, args.steps * cfg.train.batch_size / (time.perf_counter() - t)
 

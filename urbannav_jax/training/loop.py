@@ -36,7 +36,7 @@ from urbannav_jax.models import policy
 from urbannav_jax.training import checkpointing, distributed, losses, optim, run_files
 
 # Metrics whose window value is the last step's (a state, a schedule), not the window mean.
-LAST_VALUE_METRICS = ("lr", "param_norm")
+LAST_VALUE_METRICS = ("lr", "param_norm", "update_norm")
 
 
 class TrainState(NamedTuple):
@@ -66,9 +66,15 @@ def create_train_state(rng: jax.Array, example: Batch, model_cfg: ModelConfig, t
     return TrainState(jnp.zeros((), jnp.int32), params, variables.get("batch_stats", {}), tx.init(params))
 
 
-def train_step(state: TrainState, batch: Batch, key: jax.Array, *, cfg: Config, tx) -> tuple[TrainState, dict]:
+def train_step(state: TrainState, batch: Batch, key: jax.Array, diagnostics: jax.Array | bool = True, *,
+               cfg: Config, tx) -> tuple[TrainState, dict]:
     """One update. Metrics: the loss and its terms, the global norms of the gradient, the update
-    and the new params, and ``lr``, the learning rate this update applied (``schedule(step)``)."""
+    and the new params, and ``lr``, the learning rate this update applied (``schedule(step)``).
+
+    ``diagnostics`` (a traced bool) gates the update and param norms, which are 0 when it is
+    false: two more passes over every parameter cost a third of the small config's step on
+    XLA:CPU, so the loop asks for them only at log boundaries and before checkpoints.
+    """
     rng = jax.random.fold_in(key, state.step)
     batch = prepare_batch(batch, text_blind=cfg.train.text_blind)
 
@@ -81,8 +87,11 @@ def train_step(state: TrainState, batch: Batch, key: jax.Array, *, cfg: Config, 
     (total, (terms, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
+    norms = lambda u, p: (optax.tree.norm(u), optax.tree.norm(p))  # noqa: E731
+    zeros = lambda u, p: (jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32))  # noqa: E731
+    update_norm, param_norm = jax.lax.cond(diagnostics, norms, zeros, updates, params)
     metrics = {"loss": total, **terms, "grad_norm": optax.tree.norm(grads),
-               "update_norm": optax.tree.norm(updates), "param_norm": optax.tree.norm(params)}
+               "update_norm": update_norm, "param_norm": param_norm}
     lr = optim.applied_learning_rate(opt_state)  # the new state records the rate it just used
     if lr is not None:
         metrics["lr"] = lr
@@ -94,7 +103,7 @@ def compile_train_step(cfg: Config, tx, mesh, state: TrainState, example: Batch,
     repl, data_sharding = distributed.replicated(mesh), distributed.batch_sharded(mesh)
     step_fn = jax.jit(
         functools.partial(train_step, cfg=cfg, tx=tx),
-        in_shardings=(repl, data_sharding, repl),
+        in_shardings=(repl, data_sharding, repl, repl),
         out_shardings=(repl, repl),
         donate_argnums=(0, 1),
     )
@@ -102,7 +111,8 @@ def compile_train_step(cfg: Config, tx, mesh, state: TrainState, example: Batch,
         # The float16 feature buffers of a batch match no output; donating them still frees
         # them as soon as the step has read them, which is the point.
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
-        return step_fn.lower(state, distributed.to_global(example, data_sharding), key).compile()
+        return step_fn.lower(state, distributed.to_global(example, data_sharding), key,
+                             jax.ShapeDtypeStruct((), jnp.bool_, sharding=repl)).compile()
 
 
 # ----------------------------------------------------------------------------- the program
@@ -272,11 +282,19 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
         return res
 
     end = min(steps, cfg.train.stop_after) if cfg.train.stop_after > 0 else steps
+    with one_off_setup():  # placed once, so the loop sends the step no host scalar
+        quiet, report = (jax.device_put(jnp.asarray(v), repl) for v in (False, True))
+
+    def reported(done: int) -> bool:  # a step whose metrics are logged or checked before a save
+        return (done % cfg.train.log_every == 0 or done == end
+                or bool(cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0))
+
     try:
         for step in range(start, end):
-            state, m = compiled(state, distributed.to_global(next(iterator), data_sharding), step_key)
-            log.pending.append(m)
             done = step + 1
+            batch = distributed.to_global(next(iterator), data_sharding)
+            state, m = compiled(state, batch, step_key, report if reported(done) else quiet)
+            log.pending.append(m)
             if done % cfg.train.log_every == 0 or done == end:
                 log.flush(done)
             if val_set is not None and cfg.train.eval_every and done % cfg.train.eval_every == 0 and done < steps:
