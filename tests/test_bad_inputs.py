@@ -196,6 +196,9 @@ CONFIG_OVERRIDES = [  # (override, words the one line must hold)
     ("eval.batch_size=-1", ["eval.batch_size=-1", "> 0"]),
     ("eval.official_batch_size=0", ["eval.official_batch_size=0"]),
     ("model.attn_dim=102", ["model.attn_dim=102", "not divisible by model.num_heads=4"]),  # small.yaml: 4 heads
+    ("model.image_channels=20", ["model.image_channels=20", "multiples of 16"]),
+    ("model.image_widths=16,40", ["model.image_widths=[16, 40]", "multiples of 16"]),
+    ("optim.authors_t_max=0", ["optim.authors_t_max=0", "positive T_max"]),
     ("model.dropout=1", ["model.dropout=1.0", "[0, 1)"]),
     ("model.decoder_dims=16,0", ["model.decoder_dims", "widths > 0"]),
     ("model.fusion=transformer", ["model.fusion", "expected 'film'"]),

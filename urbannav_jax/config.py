@@ -541,6 +541,17 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
     if cfg.sampler.search_lower > cfg.sampler.search_upper:
         fail("sampler.search_lower", f"sampler.search_lower={cfg.sampler.search_lower} > "
              f"sampler.search_upper={cfg.sampler.search_upper}: expected lower <= upper")
+    # The authors' CNN groups 16 channels per GroupNorm: every width of it must be a multiple.
+    for key, widths in (("model.image_channels", (m.image_channels,)), ("model.image_widths", m.image_widths)):
+        if not widths or any(w < 16 or w % 16 for w in widths):
+            fail(key, f"{key}={widths[0] if key.endswith('channels') else list(widths)!r}: expected "
+                      "multiples of 16 (the film_image CNN's GroupNorm has 16 channels a group)")
+    if m.image_blocks < 1 or m.image_size < 8:
+        fail("model.image_blocks" if m.image_blocks < 1 else "model.image_size",
+             f"model.image_blocks={m.image_blocks}, model.image_size={m.image_size}: expected >= 1 block "
+             "and an image of at least 8 pixels")
+    if cfg.optim.authors_t_max < 1:
+        fail("optim.authors_t_max", f"optim.authors_t_max={cfg.optim.authors_t_max}: expected a positive T_max")
     for key, names in (("train.controls", t.controls), ("eval.baselines", e.baselines)):
         if len(set(names)) != len(names):
             fail(key, f"{key}={list(names)!r}: a name is given twice")
