@@ -79,12 +79,6 @@ class GoalSource(grain.sources.RandomAccessDataSource):
         return f"GoalSource({self._where!r}, goals={len(self)})"
 
 
-def frame_source_for(data_cfg, store: FeatureStore) -> FrameSource:
-    """The frame source for ``store`` that ``data.frames`` selects (``data_cfg``: a DataConfig
-    or the whole Config); see ``urbannav_jax.data.frames.frame_source``."""
-    return frame_source(data_cfg, store)
-
-
 def _image_source(store: FeatureStore, with_image: bool, frames: FrameSource | None) -> FrameSource | None:
     if not with_image:
         return None
