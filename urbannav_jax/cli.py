@@ -128,8 +128,29 @@ def import_torch_main(argv: list[str] | None = None) -> None:
     import_torch(argv)
 
 
+def _delegate(module: str, function: str = "main"):
+    """A subcommand whose parser lives in its own module, imported only when it runs."""
+
+    def run(argv: list[str] | None = None):
+        import importlib
+
+        return getattr(importlib.import_module(module), function)(argv)
+
+    run.__name__ = f"{module.rsplit('.', 1)[-1]}_{function}"
+    return run
+
+
 COMMANDS = {"train": train_main, "tables": tables_main, "extract": extract_main, "verify": verify_main,
-            "summary": summary_main, "import-torch": import_torch_main}
+            "summary": summary_main, "import-torch": import_torch_main,
+            "sweep": _delegate("urbannav_jax.training.sweep"),
+            "export": _delegate("urbannav_jax.export"),
+            "replay": _delegate("urbannav_jax.replay"),
+            "merge-stores": _delegate("urbannav_jax.extract.merge"),
+            "import-poses": _delegate("urbannav_jax.curate.trajectories"),
+            "filter-report": _delegate("urbannav_jax.curate.filter"),
+            "build-dataset": _delegate("urbannav_jax.curate.build"),
+            "review": _delegate("urbannav_jax.curate.review"),
+            "apply-review": _delegate("urbannav_jax.curate.review", "apply_main")}
 
 
 def main(argv: list[str] | None = None) -> None:
