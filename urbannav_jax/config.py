@@ -30,6 +30,7 @@ class ConfigError(UserError, ValueError):
 
 # The controls the main job can train beside the policy, and the baselines it can score.
 Control = Literal["text_blind"]
+BestMetric = Literal["", "AOE", "MAOE", "ADE", "MADE", "WF", "arrival_acc"]  # train.best_metric
 Baseline = Literal["constant_velocity"]
 CONTROLS: tuple[str, ...] = typing.get_args(Control)
 BASELINES: tuple[str, ...] = typing.get_args(Baseline)
@@ -134,6 +135,30 @@ class ModelConfig:
     # cross_attention: False feeds every layer the original text and obs, as the authors' loop
     # does (only the last layer reaches the output); True chains the layers
     cross_attention_chained: bool = True
+    # The paper's adapted baselines (docs/REFERENCE.md, "Baselines"; models/baselines.py); the
+    # keys below are read by them only, and urbannav ignores them. Defaults: the published sizes.
+    policy: Literal["urbannav", "vint_clip", "nomad_clip", "lelan"] = "urbannav"
+    baseline_dim: int = 0  # token width E; 0 = published (ViNT 512, NoMaD 256, LeLaN 256)
+    baseline_layers: int = 4
+    baseline_heads: int = 4
+    baseline_ff_factor: int = 4
+    unet_dims: tuple[int, ...] = (64, 128, 256)  # nomad_clip: ConditionalUnet1D down_dims
+    unet_step_embed: int = 256  # nomad_clip: diffusion-step embedding width
+    unet_kernel: int = 3  # nomad_clip: conv kernel (ConditionalUnet1D's default, which NoMaD keeps)
+    diffusion_steps: int = 10  # nomad_clip: DDPM steps, training and sampling
+    goal_mask_prob: float = 0.5  # nomad_clip: per-sample goal masking in training
+    sample_seed: int = 0  # nomad_clip: the evaluation noise, so predictions are deterministic
+    lelan_channels: int = 128  # lelan: FiLM block width
+    lelan_blocks: int = 8  # lelan: FiLM residual blocks
+
+
+# vint.yaml obs_encoding_size; nomad.yaml and lelan.yaml encoding_size
+PUBLISHED_BASELINE_WIDTH = {"vint_clip": 512, "nomad_clip": 256, "lelan": 256}
+
+
+def baseline_width(m: ModelConfig) -> int:
+    """The token width E of a baseline policy: ``model.baseline_dim``, or its published width."""
+    return m.baseline_dim or PUBLISHED_BASELINE_WIDTH[m.policy]
 
 
 @dataclass(frozen=True)
@@ -145,6 +170,7 @@ class LossConfig:
     w_arr: float = 1.0
     w_hall: float = 0.1
     w_heading: float = 1.0  # orientation head vs GT motion headings; 0 = the authors' loss exactly
+    w_diffusion: float = 1.0  # model.policy=nomad_clip: noise-prediction MSE (NoMaD: 1 - alpha, alpha 1e-4)
     reg_form: Literal["l1", "l2"] = "l1"  # code: L1; paper text: L2
     hall_form: Literal["mse", "l1"] = "mse"  # code: MSE; paper text: L1
 
@@ -170,7 +196,10 @@ class TrainConfig:
     # Where a run lives is not its identity: a moved or renamed run directory resumes.
     name: str = field(default="urbannav", metadata=_RESUMABLE)
     run_dir: str = field(default="runs", metadata=_RESUMABLE)  # the run goes to <run_dir>/<name>
-    seed: int = 0
+    seed: int = 0  # init and dropout keys (and the data order unless data_seed is set)
+    # seed of the training data order (shuffle and sampling); -1 = train.seed. A sweep's members
+    # share one data stream, so each member's config records it (urbannav_jax/training/sweep.py)
+    data_seed: int = -1
     batch_size: int = 16  # global batch
     steps: int = 0  # 0 = derive from epochs
     epochs: float = 100.0
@@ -179,9 +208,23 @@ class TrainConfig:
     checkpoint_every: int = field(default=0, metadata=_RESUMABLE)  # 0 = no intermediate checkpoints
     # stop at this step with a checkpoint (a time-boxed job); rerun to resume
     stop_after: int = field(default=0, metadata=_RESUMABLE)
+    keep_checkpoints: int = field(default=2, metadata=_RESUMABLE)  # newest step checkpoints kept in checkpoints/
+    # keep <run>/best/ (params + best.json) by this validation metric (exact mode; arrival_acc: higher
+    # is better, the rest lower); "" = off. Validation runs every train.eval_every and at the end
+    best_metric: BestMetric = field(default="", metadata=_RESUMABLE)
+    # fine-tune: start from the params.safetensors of this finished run directory (or its best/ folder),
+    # optimizer and data order fresh; "" = from scratch. Ignored once this run has its own checkpoint
+    init_from: str = ""
     text_blind: bool = False  # zero the instruction features (the text-blind control)
+    # "bf16": bfloat16 compute (model.dtype=bfloat16 follows), float32 params, optimizer state, loss
+    # and metrics; "f32": float32 throughout. Setting either key sets both; contradicting them is an error.
+    precision: Literal["f32", "bf16"] = "f32"
     controls: tuple[Control, ...] = field(default=(), metadata=_RESUMABLE)  # the main job also trains these
     progress: bool = field(default=True, metadata=_RESUMABLE)
+    # devices of the mesh's "fsdp" axis: params and Adam moments are sharded over them, the batch over
+    # all devices; the "data" axis gets the rest (device count / fsdp). 1 = plain data parallel. The
+    # checkpoint restores onto any layout, so a resumed run may change it (urbannav_jax/training/distributed.py)
+    fsdp: int = field(default=1, metadata=_RESUMABLE)
 
 
 @dataclass(frozen=True)
@@ -199,6 +242,79 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class CurateConfig:
+    """Building a dataset from walking videos (docs/REFERENCE.md, "Data construction";
+    urbannav_jax/curate). Every key is resumable metadata: curation settings never change what a
+    run trains on a store that already exists. Names are prefixed by the stage that reads them."""
+
+    # trajectories (curate/trajectories.py): visual-odometry poses -> traj_data.txt per clip
+    traj_clip_seconds: float = field(default=120.0, metadata=_RESUMABLE)  # official/video.py --clip-seconds
+    traj_rate_hz: float = field(default=5.0, metadata=_RESUMABLE)  # pose rows a second (the release: 5 Hz)
+    # input poses further apart than this (or next to a lost one) give NaN rows, as in the release
+    gap_max_s: float = field(default=1.0, metadata=_RESUMABLE)
+    # filter (curate/filter.py): the robot-compatible rules, in the paper's order
+    pitch_max_deg: float = field(default=15.0, metadata=_RESUMABLE)  # reject: pitch spread above this
+    # pitch spread = quantile(1 - q) - quantile(q) of the per-pose pitch; 0 = max - min
+    pitch_quantile: float = field(default=0.0, metadata=_RESUMABLE)
+    view_motion_max_deg: float = field(default=60.0, metadata=_RESUMABLE)  # reject: view vs motion above this
+    view_motion_window_s: float = field(default=4.0, metadata=_RESUMABLE)  # sliding window length
+    # a window that moves less than this share of the clip's median window displacement is skipped
+    # (standing still has no direction of motion; VO scale is arbitrary, so the bound is relative)
+    view_motion_min_move: float = field(default=0.25, metadata=_RESUMABLE)
+    crowd_people: int = field(default=5, metadata=_RESUMABLE)  # a frame with more people than this is crowded
+    crowd_frames: int = field(default=3, metadata=_RESUMABLE)  # reject: more crowded frames than this
+    # person detector: "hog" (OpenCV's HOG people detector, or its NumPy port on OpenCV 5; offline),
+    # "onnx" (a YOLO-style model file, e.g. YOLOv10 as the paper), "json" (detections from detector_path)
+    detector: Literal["hog", "onnx", "json"] = field(default="hog", metadata=_RESUMABLE)
+    detector_path: str = field(default="", metadata=_RESUMABLE)  # onnx model or detections JSON
+    detector_score_min: float = field(default=0.5, metadata=_RESUMABLE)  # a box counts at this score
+    detector_input_size: int = field(default=640, metadata=_RESUMABLE)  # onnx: square letterboxed input
+    detector_nms_iou: float = field(default=0.45, metadata=_RESUMABLE)  # onnx yolov8 layout: NMS overlap
+    detector_person_class: int = field(default=0, metadata=_RESUMABLE)  # onnx: class id of "person" (COCO 0)
+    # annotation (curate/vlm.py, curate/annotate.py): landmarks and instructions from a vision-language
+    # model behind an OpenAI-compatible chat-completions endpoint (e.g. Qwen2.5-VL served by vLLM)
+    vlm_url: str = field(default="", metadata=_RESUMABLE)  # base URL (http://host:8000); build-dataset --vlm
+    vlm_model: str = field(default="Qwen/Qwen2.5-VL-72B-Instruct", metadata=_RESUMABLE)  # the served model name
+    vlm_api_key_env: str = field(default="", metadata=_RESUMABLE)  # env variable holding a bearer token ("" = none)
+    vlm_prompts_dir: str = field(default="", metadata=_RESUMABLE)  # landmarks.txt / instruction.txt ("" = packaged)
+    vlm_concurrency: int = field(default=8, metadata=_RESUMABLE)  # requests in flight at once
+    vlm_timeout_s: float = field(default=120.0, metadata=_RESUMABLE)  # one request
+    vlm_retries: int = field(default=4, metadata=_RESUMABLE)  # extra tries after a failed or malformed reply
+    vlm_backoff_s: float = field(default=1.0, metadata=_RESUMABLE)  # first retry wait; doubles, plus jitter
+    vlm_backoff_max_s: float = field(default=30.0, metadata=_RESUMABLE)  # cap on one wait
+    vlm_max_tokens: int = field(default=512, metadata=_RESUMABLE)
+    vlm_temperature: float = field(default=0.0, metadata=_RESUMABLE)
+    # which frames are asked: every vlm_frame_stride-th from vlm_first_frame (the sampler uses a goal only
+    # after context + search_lower = 18 frames); the release has about 65 instructions a 120 s clip
+    vlm_first_frame: int = field(default=19, metadata=_RESUMABLE)
+    vlm_frame_stride: int = field(default=2, metadata=_RESUMABLE)
+    vlm_max_landmarks: int = field(default=3, metadata=_RESUMABLE)  # kept per frame, most confident first
+    vlm_min_confidence: float = field(default=0.5, metadata=_RESUMABLE)  # proposals below this are dropped
+    # distance estimate (curate/annotate.py): the box centre's bearing needs the camera's horizontal field
+    # of view; its depth comes from the box height and an assumed landmark height
+    vlm_hfov_deg: float = field(default=70.0, metadata=_RESUMABLE)
+    vlm_landmark_height_m: float = field(default=2.0, metadata=_RESUMABLE)  # assumed height behind a box's depth
+    # the walker passes a landmark where the path comes nearest its estimated position, within this
+    vlm_pass_max_m: float = field(default=10.0, metadata=_RESUMABLE)
+    # metres per pose unit: the median 1 Hz step is taken as this walking speed (0: poses are metres already)
+    vlm_walking_speed_mps: float = field(default=1.4, metadata=_RESUMABLE)
+
+
+@dataclass(frozen=True)
+class DistConfig:
+    """How the processes of a multi-host job find each other (jax.distributed.initialize). Every key
+    is resumable: where a job runs is not what it trains. Unset values come from the standard
+    environment variables JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID."""
+
+    # auto: initialize when a cluster is detected (TPU pod, SLURM, Open MPI) or a value below (or its
+    # environment variable) is set, else run as one process; off: never; explicit: the values below
+    initialize: Literal["auto", "off", "explicit"] = field(default="auto", metadata=_RESUMABLE)
+    coordinator_address: str = field(default="", metadata=_RESUMABLE)  # host:port of process 0
+    num_processes: int = field(default=0, metadata=_RESUMABLE)  # 0 = from the environment
+    process_id: int = field(default=-1, metadata=_RESUMABLE)  # -1 = from the environment
+
+
+@dataclass(frozen=True)
 class Config:
     data: DataConfig = field(default_factory=DataConfig)
     synth: SynthConfig = field(default_factory=SynthConfig)
@@ -208,6 +324,8 @@ class Config:
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    curate: CurateConfig = field(default_factory=CurateConfig)
+    dist: DistConfig = field(default_factory=DistConfig)
 
 
 # ----------------------------------------------------------------------------- schema walking
@@ -472,11 +590,22 @@ VALUE_RULES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "model.dropout": _UNIT_OPEN,
     "model.film_blocks": _NON_NEGATIVE,
     "model.num_freqs": _POSITIVE,
+    "model.baseline_dim": (_non_negative, ">= 0 (0 = the baseline's published width)"),
+    "model.baseline_layers": _POSITIVE,
+    "model.baseline_heads": _POSITIVE,
+    "model.baseline_ff_factor": _POSITIVE,
+    "model.unet_kernel": ((lambda v: v > 0 and v % 2 == 1), "an odd kernel size > 0"),
+    "model.unet_step_embed": ((lambda v: v >= 4 and v % 2 == 0), "an even width >= 4"),
+    "model.diffusion_steps": _POSITIVE,
+    "model.goal_mask_prob": _UNIT_CLOSED,
+    "model.lelan_channels": ((lambda v: v >= 16 and v % 16 == 0), "a multiple of 16 (GroupNorm of 16 channels)"),
+    "model.lelan_blocks": _POSITIVE,
     "loss.w_reg": _NON_NEGATIVE,
     "loss.w_ori": _NON_NEGATIVE,
     "loss.w_arr": _NON_NEGATIVE,
     "loss.w_hall": _NON_NEGATIVE,
     "loss.w_heading": _NON_NEGATIVE,
+    "loss.w_diffusion": _NON_NEGATIVE,
     "optim.lr": _POSITIVE,
     "optim.weight_decay": _NON_NEGATIVE,
     "optim.warmup_steps": _NON_NEGATIVE,
@@ -484,6 +613,7 @@ VALUE_RULES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "optim.b1": _UNIT_OPEN,
     "optim.b2": _UNIT_OPEN,
     "optim.grad_clip": (_non_negative, ">= 0 (0 = off)"),
+    "train.data_seed": ((lambda v: v >= -1), ">= -1 (-1 = train.seed)"),
     "train.batch_size": _POSITIVE,
     "train.steps": (_non_negative, ">= 0 (0 = derive from train.epochs)"),
     "train.epochs": _POSITIVE,
@@ -491,9 +621,42 @@ VALUE_RULES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "train.log_every": _POSITIVE,
     "train.checkpoint_every": (_non_negative, ">= 0 (0 = none)"),
     "train.stop_after": (_non_negative, ">= 0 (0 = run to the end)"),
+    "train.keep_checkpoints": _POSITIVE,
+    "train.fsdp": (_positive, ">= 1 (1 = params replicated on every device)"),
+    "dist.num_processes": (_non_negative, ">= 0 (0 = from the environment)"),
+    "dist.process_id": ((lambda v: v >= -1), ">= -1 (-1 = from the environment)"),
     "eval.batch_size": _POSITIVE,
     "eval.official_batch_size": _POSITIVE,
     "eval.samples_per_goal": _POSITIVE,
+    "curate.traj_clip_seconds": _POSITIVE,
+    "curate.traj_rate_hz": _POSITIVE,
+    "curate.gap_max_s": _POSITIVE,
+    "curate.pitch_max_deg": _POSITIVE,
+    "curate.pitch_quantile": ((lambda v: 0 <= v < 0.5), "in [0, 0.5)"),
+    "curate.view_motion_max_deg": _POSITIVE,
+    "curate.view_motion_window_s": _POSITIVE,
+    "curate.view_motion_min_move": _NON_NEGATIVE,
+    "curate.crowd_people": _NON_NEGATIVE,
+    "curate.crowd_frames": _NON_NEGATIVE,
+    "curate.detector_score_min": _UNIT_CLOSED,
+    "curate.detector_input_size": _POSITIVE,
+    "curate.detector_nms_iou": _UNIT_CLOSED,
+    "curate.detector_person_class": _NON_NEGATIVE,
+    "curate.vlm_concurrency": _POSITIVE,
+    "curate.vlm_timeout_s": _POSITIVE,
+    "curate.vlm_retries": _NON_NEGATIVE,
+    "curate.vlm_backoff_s": _NON_NEGATIVE,
+    "curate.vlm_backoff_max_s": _NON_NEGATIVE,
+    "curate.vlm_max_tokens": _POSITIVE,
+    "curate.vlm_temperature": _NON_NEGATIVE,
+    "curate.vlm_first_frame": _NON_NEGATIVE,
+    "curate.vlm_frame_stride": _POSITIVE,
+    "curate.vlm_max_landmarks": _POSITIVE,
+    "curate.vlm_min_confidence": _UNIT_CLOSED,
+    "curate.vlm_hfov_deg": ((lambda v: 0 < v < 180), "in (0, 180)"),
+    "curate.vlm_pass_max_m": _POSITIVE,
+    "curate.vlm_landmark_height_m": _POSITIVE,
+    "curate.vlm_walking_speed_mps": _NON_NEGATIVE,
 }
 
 
@@ -503,10 +666,35 @@ def _get(cfg: Any, key: str) -> Any:
     return cfg
 
 
+def _host_port(address: str) -> bool:
+    host, _, port = address.rpartition(":")
+    return bool(host.strip()) and port.isdigit() and 0 < int(port) < 65536
+
+
+PRECISION_DTYPES = {"f32": "float32", "bf16": "bfloat16"}  # train.precision -> model.dtype
+
+
+def _resolve_precision(cfg: Config, sources: dict[str, str]) -> Config:
+    """One meaning for two keys: bf16 training is bfloat16 compute. Either key set to bf16 sets
+    the other; a config that sets them to different precisions is rejected."""
+    precision, dtype = cfg.train.precision, cfg.model.dtype
+    if PRECISION_DTYPES[precision] == dtype:
+        return cfg
+    if "train.precision" in sources and "model.dtype" in sources:
+        raise ConfigError(f"{sources['train.precision']}: train.precision={precision!r} contradicts model.dtype="
+                          f"{dtype!r} ({sources['model.dtype']}): expected model.dtype="
+                          f"{PRECISION_DTYPES[precision]!r}, or set only one of the two keys")
+    if "bfloat16" not in (dtype, PRECISION_DTYPES[precision]):
+        return cfg
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, precision="bf16"),
+                               model=dataclasses.replace(cfg.model, dtype="bfloat16"))
+
+
 def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
     """``cfg`` if every value is in range, else a ConfigError naming the key, where it was set
     (file or override) and what is expected."""
     sources = sources or {}
+    cfg = _resolve_precision(cfg, sources)
 
     def fail(key: str, message: str) -> typing.NoReturn:
         where = sources.get(key)
@@ -538,6 +726,17 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
     if m.attn_dim % m.num_heads:
         fail("model.attn_dim" if "model.attn_dim" in sources else "model.num_heads",
              f"model.attn_dim={m.attn_dim} is not divisible by model.num_heads={m.num_heads}")
+    if m.policy != "urbannav":
+        if baseline_width(m) % m.baseline_heads:
+            fail("model.baseline_dim" if "model.baseline_dim" in sources else "model.baseline_heads",
+                 f"model.policy={m.policy!r}: token width {baseline_width(m)} is not divisible by "
+                 f"model.baseline_heads={m.baseline_heads}")
+        if baseline_width(m) < 16:
+            fail("model.baseline_dim", f"model.baseline_dim={m.baseline_dim}: expected >= 16 (the heads are E/4 "
+                 "and E/16 wide)")
+        if not m.unet_dims or any(w < 8 or w % 8 for w in m.unet_dims):
+            fail("model.unet_dims", f"model.unet_dims={list(m.unet_dims)!r}: expected widths that are multiples "
+                 "of 8 (GroupNorm of 8 groups)")
     if cfg.sampler.search_lower > cfg.sampler.search_upper:
         fail("sampler.search_lower", f"sampler.search_lower={cfg.sampler.search_lower} > "
              f"sampler.search_upper={cfg.sampler.search_upper}: expected lower <= upper")
@@ -552,6 +751,13 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
              "and an image of at least 8 pixels")
     if cfg.optim.authors_t_max < 1:
         fail("optim.authors_t_max", f"optim.authors_t_max={cfg.optim.authors_t_max}: expected a positive T_max")
+    dist = cfg.dist
+    if dist.coordinator_address and not _host_port(dist.coordinator_address):
+        fail("dist.coordinator_address", f"dist.coordinator_address={dist.coordinator_address!r}: expected "
+             "host:port of process 0, e.g. 10.0.0.1:1234")
+    if dist.num_processes and dist.process_id >= dist.num_processes:
+        fail("dist.process_id", f"dist.process_id={dist.process_id}: expected < dist.num_processes="
+             f"{dist.num_processes}")
     for key, names in (("train.controls", t.controls), ("eval.baselines", e.baselines)):
         if len(set(names)) != len(names):
             fail(key, f"{key}={list(names)!r}: a name is given twice")
