@@ -146,8 +146,10 @@ def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int,
     """Endless training batches: ``Batch`` of numpy arrays with ``batch_size`` rows (this
     process's part of the global batch ``batch_size * process_count``).
 
-    source (usable goals) -> this process's shard -> shuffle(seed) -> repeat (a new permutation
-    per epoch) -> sample (Grain's per-element RNG) -> batch(drop_remainder) -> IterDataset.
+    source (usable goals) -> shuffle(seed) -> repeat (a new permutation per epoch) -> sample
+    (Grain's per-element RNG) -> batch -> this process's batches -> IterDataset. Every process
+    reads the whole store (the same data path everywhere); each samples only its rows of the global
+    batch, so P processes of ``batch_size`` rows yield what one process of ``P * batch_size`` would.
     ``num_workers > 0`` adds Grain multiprocessing prefetch (same batches; the iterator state stays
     checkpointable); ``read_options`` default: ``DEFAULT_READ_OPTIONS``. ``with_image`` fills
     ``Batch.image`` from ``frames`` (default: ``data.frames=auto`` for this store).
@@ -159,16 +161,20 @@ def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int,
         raise ValueError(f"{store.path}: no usable goals for the sampler config "
                          f"(context {sampler_cfg.context}, search [{sampler_cfg.search_lower}, "
                          f"{sampler_cfg.search_upper}]); {store.num_goals} goals in the store")
-    ds = grain.MapDataset.source(source)[process_index::process_count]
-    if len(ds) < batch_size:
-        raise ValueError(f"{store.path}: {len(ds)} usable goals on process {process_index}, fewer than "
-                         f"one batch of {batch_size}")
-    # Each process draws its own noise: decorrelate the per-element RNG streams across processes.
-    sample_seed = int(np.random.SeedSequence([seed, process_index]).generate_state(1)[0])
+    ds = grain.MapDataset.source(source)
+    if len(ds) < batch_size * process_count:
+        raise ValueError(f"{store.path}: {len(ds)} usable goals, fewer than one global batch of "
+                         f"{batch_size * process_count}")
+    # One global stream for all processes: the shuffled, sampled goals cut into per-process batches,
+    # batch k of process p = rows [p*B, (p+1)*B) of global batch k. A job gets the batches (and the
+    # per-element RNG, keyed by the global element index) of one process feeding every device.
+    sample_seed = int(np.random.SeedSequence([seed, 0]).generate_state(1)[0])
     ds = (ds.shuffle(seed=seed)
           .repeat(None)
           .random_map(SampleGoal(store, sampler_cfg, _image_source(store, with_image, frames)), seed=sample_seed)
           .batch(batch_size, drop_remainder=True, batch_fn=_collate))
+    if process_count > 1:  # lazy: a process samples only its own rows
+        ds = ds[process_index::process_count]
     it = ds.to_iter_dataset(read_options or DEFAULT_READ_OPTIONS)
     if num_workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))

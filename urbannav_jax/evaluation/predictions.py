@@ -3,6 +3,11 @@
 A predictor maps a host ``Batch`` to ``PredictorOutput``. The policy predictor places the
 variables on the device once and sends only the model's inputs (``ModelInputs``) per batch:
 targets stay on the host, where scoring reads them.
+
+In a multi-process job each process builds only its rows of every global batch, the policy
+runs on every device and gives each process its rows back, and ``collect_predictions(gather=True)``
+gathers the rows of all processes (predictions, targets, weights, indices), so every process ends
+up with the same ``Predictions`` and scores the same table.
 """
 
 from __future__ import annotations
@@ -76,21 +81,48 @@ def policy_predictor(variables: dict, cfg: Config, mesh, *, text_blind: bool | N
     fn = _jitted_predict(cfg.model, blind, mesh)
     on_device = jax.device_put(variables, distributed.replicated(mesh))
     data_sharding = distributed.batch_sharded(mesh)
-    return lambda batch: fn(on_device, distributed.to_global(ModelInputs.from_batch(batch), data_sharding))
+    if jax.process_count() == 1:
+        return lambda batch: fn(on_device, distributed.to_global(ModelInputs.from_batch(batch), data_sharding))
+
+    def this_process_rows(batch: Batch) -> PredictorOutput:  # several processes: each gets its own rows back
+        inputs = distributed.to_global(ModelInputs.from_batch(batch), data_sharding)
+        out = fn(on_device, inputs)  # replicated: every row on every process
+        rows = distributed.process_rows(inputs.obs)
+        return PredictorOutput(*(None if x is None else np.asarray(jax.device_get(x))[rows] for x in out))
+
+    return this_process_rows
 
 
-def collect_predictions(predictor: Predictor, batches: Iterator[Batch]) -> Predictions:
-    """Run a predictor over padded evaluation batches; keep the real rows, in eval-set order."""
+class _HostRows(NamedTuple):
+    """The host side of an evaluation batch that scoring reads."""
+
+    gt: np.ndarray
+    arrived: np.ndarray
+    step_scale: np.ndarray
+    index: np.ndarray
+    weight: np.ndarray
+
+
+def collect_predictions(predictor: Predictor, batches: Iterator[Batch], *, gather: bool = False) -> Predictions:
+    """Run a predictor over padded evaluation batches; keep the real rows, in eval-set order.
+
+    ``gather``: the batches are this process's rows of a multi-process evaluation; every
+    process's rows are gathered (a collective: every process calls it with as many batches).
+    """
     parts: dict[str, list] = {k: [] for k in Predictions._fields}
     has_logit = True
     for batch in batches:
         out = PredictorOutput(*jax.device_get(tuple(predictor(batch))))
-        keep = np.asarray(batch.weight) > 0
+        host = _HostRows(*(np.asarray(x) for x in (batch.waypoints, batch.arrived, batch.step_scale,
+                                                    batch.index, batch.weight)))
+        if gather:
+            host, out = distributed.gather_rows((host, out))
+        keep = host.weight > 0
         parts["waypoints"].append(np.asarray(out.waypoints)[keep])
-        parts["gt"].append(np.asarray(batch.waypoints)[keep])
-        parts["arrived"].append(np.asarray(batch.arrived)[keep])
-        parts["step_scale"].append(np.asarray(batch.step_scale)[keep])
-        parts["index"].append(np.asarray(batch.index)[keep])
+        parts["gt"].append(host.gt[keep])
+        parts["arrived"].append(host.arrived[keep])
+        parts["step_scale"].append(host.step_scale[keep])
+        parts["index"].append(host.index[keep])
         if out.arrival_logit is None:
             has_logit = False
         else:

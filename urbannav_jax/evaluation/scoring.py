@@ -4,6 +4,11 @@
 ``{"exact": {...}, "exact_metres": {...}, "official": {...}, "num_samples": N}``; "official" is
 absent when a split has fewer samples than one official batch (the authors' loader drops the
 ragged last batch, so such a split has no official score).
+
+The policy is scored across processes (``across_processes=True``): each process samples only its
+rows of every global batch of ``eval.batch_size`` and the model runs on all devices, so neither
+the sampling nor the forward pass is repeated anywhere; the predictions are then gathered so every
+process computes the same table. Host predictors (the baselines) are cheap and run everywhere.
 """
 
 from __future__ import annotations
@@ -11,12 +16,15 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import jax
+
 from urbannav_jax import metrics as metrics_lib
 from urbannav_jax.config import Config
 from urbannav_jax.data import pipeline
 from urbannav_jax.data.store import FeatureStore
 from urbannav_jax.errors import UserError
 from urbannav_jax.evaluation.predictions import Predictions, Predictor, collect_predictions, policy_predictor
+from urbannav_jax.training import distributed
 
 EvalStores = dict[str, tuple[FeatureStore, Path]]  # split -> (opened store, its directory)
 TABLE_KEYS = ("AOE", "MAOE", "ADE", "MADE", "arrival_acc", "WF")
@@ -66,21 +74,31 @@ def pixel_kwargs(cfg: Config, store: FeatureStore) -> dict[str, Any]:
     return {"with_image": True, "frames": frames.frame_source(cfg.data, store)}
 
 
-def score_eval_set(predictor: Predictor, store: FeatureStore, eval_set: pipeline.EvalSet, cfg: Config) -> dict:
-    batches = pipeline.eval_batches(store, eval_set, cfg.sampler, cfg.eval.batch_size, **pixel_kwargs(cfg, store))
-    return score(collect_predictions(predictor, batches), cfg.eval.official_batch_size)
+def score_eval_set(predictor: Predictor, store: FeatureStore, eval_set: pipeline.EvalSet, cfg: Config, *,
+                   across_processes: bool = False) -> dict:
+    """Score ``predictor`` on ``eval_set``; ``across_processes``: a device predictor (the policy)
+    whose global batch the processes of a multi-process job share (see the module docstring)."""
+    processes = jax.process_count() if across_processes else 1
+    if processes > 1 and cfg.eval.batch_size % jax.device_count():
+        raise distributed.BatchSizeError(f"eval.batch_size={cfg.eval.batch_size} must be a multiple of the "
+                                         f"{jax.device_count()} devices of a multi-process job")
+    rows = dict(process_index=jax.process_index(), process_count=processes) if processes > 1 else {}
+    batches = pipeline.eval_batches(store, eval_set, cfg.sampler, cfg.eval.batch_size // processes, **rows,
+                                    **pixel_kwargs(cfg, store))
+    return score(collect_predictions(predictor, batches, gather=processes > 1), cfg.eval.official_batch_size)
 
 
-def evaluate_predictor(predictor: Predictor, store: FeatureStore, store_dir: Path, cfg: Config) -> dict:
+def evaluate_predictor(predictor: Predictor, store: FeatureStore, store_dir: Path, cfg: Config, *,
+                       across_processes: bool = False) -> dict:
     """Score a predictor on the fixed evaluation set stored beside ``store``."""
     eval_set = pipeline.ensure_eval_set(store, store_dir, cfg.sampler, seed=cfg.data.eval_seed,
                                         samples_per_goal=cfg.eval.samples_per_goal)
-    return score_eval_set(predictor, store, eval_set, cfg)
+    return score_eval_set(predictor, store, eval_set, cfg, across_processes=across_processes)
 
 
 def evaluate_variables(variables: dict, cfg: Config, mesh, eval_stores: EvalStores) -> dict[str, dict]:
     predictor = policy_predictor(variables, cfg, mesh)
-    return {split: evaluate_predictor(predictor, store, store_dir, cfg)
+    return {split: evaluate_predictor(predictor, store, store_dir, cfg, across_processes=True)
             for split, (store, store_dir) in eval_stores.items()}
 
 

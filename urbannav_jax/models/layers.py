@@ -41,9 +41,56 @@ def symmetric_uniform(bound: float) -> Initializer:
     return init
 
 
+def physical_transpose(m_MxN: jax.Array) -> jax.Array:
+    """``m.T`` materialised as a row-major copy that XLA cannot fold back into the next dot.
+
+    XLA:CPU runs a bfloat16 dot on AMX only when both operands are plain row-major; a dot it
+    sees with a transposed operand (every dot of a backward pass) falls back to a path about 6x
+    slower. The barrier sits on the flat reshape because a barrier on the 2-D transpose alone is
+    seen through: the flat copy is what forces the transpose to happen in memory.
+    """
+    m, n = m_MxN.shape
+    return jax.lax.optimization_barrier(jnp.transpose(m_MxN).reshape(-1)).reshape(n, m)
+
+
+@jax.custom_vjp
+def _matmul_low_precision(x_MxK: jax.Array, kernel_KxN: jax.Array) -> jax.Array:
+    """``x @ kernel`` in x's (narrow) dtype with float32 accumulation, the kernel float32.
+
+    The kernel is cast inside, so its gradient is accumulated and returned in float32 rather
+    than rounded to the compute dtype first; the input's gradient comes back in its own dtype.
+    """
+    return jnp.dot(x_MxK, kernel_KxN.astype(x_MxK.dtype), preferred_element_type=jnp.float32)
+
+
+def _matmul_low_precision_fwd(x_MxK, kernel_KxN):
+    k_low = kernel_KxN.astype(x_MxK.dtype)
+    return jnp.dot(x_MxK, k_low, preferred_element_type=jnp.float32), (x_MxK, k_low)
+
+
+def _matmul_low_precision_bwd(residuals, dy_MxN):
+    x_MxK, k_low_KxN = residuals
+    dy = dy_MxN.astype(x_MxK.dtype)  # the output was rounded to this dtype downstream: lossless
+    dx = jnp.dot(dy, physical_transpose(k_low_KxN), preferred_element_type=jnp.float32)
+    dk = jnp.dot(physical_transpose(x_MxK), dy, preferred_element_type=jnp.float32)
+    return dx.astype(x_MxK.dtype), dk
+
+
+_matmul_low_precision.defvjp(_matmul_low_precision_fwd, _matmul_low_precision_bwd)
+
+
 def dense(x: jax.Array, kernel: jax.Array, bias: jax.Array | None, dtype: Dtype) -> jax.Array:
-    """``x @ kernel + bias`` in ``dtype``, accumulated in float32 when ``dtype`` is narrower."""
-    y = jnp.matmul(x.astype(dtype), kernel.astype(dtype), preferred_element_type=jnp.float32)
+    """``x @ kernel + bias`` in ``dtype``, accumulated in float32 when ``dtype`` is narrower.
+
+    float32 is the plain matmul. A narrower dtype goes through a custom VJP whose backward dots
+    read physically transposed operands (``physical_transpose``) and whose kernel gradient stays
+    float32; its values are those of the plain narrow matmul's gradients up to rounding.
+    """
+    if jnp.dtype(dtype) == jnp.float32:
+        y = jnp.matmul(x.astype(dtype), kernel.astype(dtype), preferred_element_type=jnp.float32)
+    else:
+        x = x.astype(dtype)
+        y = _matmul_low_precision(x.reshape(-1, x.shape[-1]), kernel).reshape(*x.shape[:-1], kernel.shape[-1])
     if bias is not None:
         y = y + bias.astype(jnp.float32).reshape((1,) * (y.ndim - 1) + (-1,))
     return y.astype(dtype)

@@ -21,7 +21,7 @@ from urbannav_jax.config import CONTROLS, Config
 from urbannav_jax.errors import UserError
 from urbannav_jax.evaluation import baselines as baselines_lib
 from urbannav_jax.evaluation import rescore, scoring
-from urbannav_jax.training import loop
+from urbannav_jax.training import distributed, loop, run_files
 
 SYNTH_DATASET = "urbannav_synth"
 METRIC_KEYS = ("AOE", "MAOE", "ADE", "MADE")
@@ -69,11 +69,20 @@ def control_label(control: str) -> str:
 
 def run_main_job(cfg: Config) -> dict[str, Any]:
     t0 = time.perf_counter()
+    distributed.initialize(cfg.dist)  # first: a multi-process job must join before JAX starts
     jobs = {OURS: cfg, **{control_label(c): control_config(cfg, c) for c in cfg.train.controls}}
     for job_cfg in jobs.values():  # reject a mismatched command before any data work or any write
         loop.check_run_dir(job_cfg)
-    ensure_data(cfg)
+    if distributed.is_primary():  # one process builds the embedded benchmark, the others wait for it
+        ensure_data(cfg)
+    distributed.barrier("urbannav data ready")
+    if not distributed.is_primary():
+        ensure_data(cfg)  # built by now: checks the stores exist
     first = loop.train_and_evaluate(cfg)
+    if "preempted_at" in first:
+        print("main job preempted; the controls, the baselines and the tables did not run. Run the same command "
+              "to resume from the checkpoint.", flush=True)
+        return {"preempted_at": first["preempted_at"], "steps": first["steps"], "checkpoint": first["checkpoint"]}
     if "stopped_at" in first:
         skipped = [f"the {c.replace('_', '-')} control" for c in cfg.train.controls] + ["the baselines"]
         print(f"main job stopped early; skipped: {', '.join(skipped)} and the tables. Run the same command "
@@ -82,6 +91,11 @@ def run_main_job(cfg: Config) -> dict[str, Any]:
     runs = {OURS: first}
     for label, job_cfg in list(jobs.items())[1:]:
         runs[label] = loop.train_and_evaluate(job_cfg)
+        if "preempted_at" in runs[label]:
+            print(f"main job preempted while training {label}; run the same command to resume it and finish "
+                  "the job.", flush=True)
+            return {"preempted_at": runs[label]["preempted_at"], "steps": runs[label]["steps"],
+                    "checkpoint": runs[label]["checkpoint"]}
     split_results = {m: r["splits"] for m, r in runs.items()}
     stores = scoring.open_eval_stores(cfg)
     for b in cfg.eval.baselines:
@@ -91,14 +105,15 @@ def run_main_job(cfg: Config) -> dict[str, Any]:
     mode = cfg.eval.mode
     rows = rescore.table_rows(split_results, mode)
     caption = rescore.caption(mode, cfg.eval.official_batch_size, published=False)
-    written = tables.write_tables(run_dir / "tables", rows, captions={"table1": caption})
+    # Process 0 writes (run_files.primary_only); the others computed the same rows and write nothing.
+    written = run_files.primary_only(tables.write_tables)(run_dir / "tables", rows, captions={"table1": caption}) or []
     summary = {
         "wall_time_s": time.perf_counter() - t0,
         "mode": mode,
         "methods": {m: {s: {k: v[k] for k in METRIC_KEYS} for s, v in r.items()} for m, r in rows.items()},
         "tables": [str(p) for p in written],
     }
-    atomic.write_text(run_dir / "main_job.json", json.dumps(summary, indent=2, allow_nan=True))
+    run_files.primary_only(atomic.write_text)(run_dir / "main_job.json", json.dumps(summary, indent=2, allow_nan=True))
     print()
     print(tables.to_markdown(tables.table1(rows, caption=caption)))
     print()

@@ -33,7 +33,7 @@ from urbannav_jax.errors import UserError
 from urbannav_jax.evaluation import scoring
 from urbannav_jax.evaluation.predictions import policy_predictor
 from urbannav_jax.models import policy
-from urbannav_jax.training import checkpointing, distributed, losses, optim, run_files
+from urbannav_jax.training import checkpointing, distributed, losses, optim, preemption, run_files
 
 # Metrics whose window value is the last step's (a state, a schedule), not the window mean.
 LAST_VALUE_METRICS = ("lr", "param_norm", "update_norm")
@@ -66,14 +66,42 @@ def create_train_state(rng: jax.Array, example: Batch, model_cfg: ModelConfig, t
     return TrainState(jnp.zeros((), jnp.int32), params, variables.get("batch_stats", {}), tx.init(params))
 
 
+def abstract_train_state(example: Batch, model_cfg: ModelConfig, tx, mesh) -> TrainState:
+    """Shapes, dtypes and shardings of the train state on ``mesh``, computed without allocating it."""
+    shapes = jax.eval_shape(functools.partial(create_train_state, model_cfg=model_cfg, tx=tx),
+                            jax.random.key(0), example)
+    shardings = distributed.state_shardings(shapes, mesh)
+    return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), shapes, shardings)
+
+
+def init_train_state(key: jax.Array, example: Batch, model_cfg: ModelConfig, tx, mesh) -> TrainState:
+    """The initial state, already in its layout on ``mesh`` (``distributed.state_shardings``).
+
+    Replicated (``train.fsdp=1``): eager init, then replicate, since jitting init costs seconds of
+    compile for a one-off computation. Sharded: init is jitted straight into the sharded layout
+    (shapes first, then ``out_shardings``), so no device ever holds a full replicated copy.
+    """
+    if mesh.shape["fsdp"] == 1:
+        return jax.device_put(create_train_state(key, example, model_cfg, tx), distributed.replicated(mesh))
+    shardings = jax.tree.map(lambda a: a.sharding, abstract_train_state(example, model_cfg, tx, mesh))
+    # The key travels as its raw bits: a host array is the same global value on every process.
+    init = jax.jit(lambda bits, ex: create_train_state(jax.random.wrap_key_data(bits), ex, model_cfg, tx),
+                   out_shardings=shardings)
+    return init(np.asarray(jax.random.key_data(key)), example)
+
+
 def train_step(state: TrainState, batch: Batch, key: jax.Array, diagnostics: jax.Array | bool = True, *,
-               cfg: Config, tx) -> tuple[TrainState, dict]:
+               cfg: Config, tx, weights: dict[str, jax.Array] | None = None) -> tuple[TrainState, dict]:
     """One update. Metrics: the loss and its terms, the global norms of the gradient, the update
     and the new params, and ``lr``, the learning rate this update applied (``schedule(step)``).
 
     ``diagnostics`` (a traced bool) gates the update and param norms, which are 0 when it is
     false: two more passes over every parameter cost a third of the small config's step on
     XLA:CPU, so the loop asks for them only at log boundaries and before checkpoints.
+
+    ``weights`` ({term: scalar}, see ``losses.compute_losses``) replaces ``cfg.loss``'s term
+    weights with traced values, so a loss-weight sweep vmaps this very step over them; None
+    (a normal run) keeps them compile-time constants from ``cfg.loss``.
     """
     rng = jax.random.fold_in(key, state.step)
     batch = prepare_batch(batch, text_blind=cfg.train.text_blind)
@@ -81,15 +109,18 @@ def train_step(state: TrainState, batch: Batch, key: jax.Array, diagnostics: jax
     def loss_fn(params):
         variables = {"params": params, "batch_stats": state.batch_stats}
         out = policy.apply(variables, batch, cfg.model, train=True, rng=rng)
-        total, terms = losses.compute_losses(out, batch, cfg.loss)
+        total, terms = losses.compute_losses(out, batch, cfg.loss, weights)
         return total, (terms, out.batch_stats)
 
     (total, (terms, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    norms = lambda u, p: (optax.tree.norm(u), optax.tree.norm(p))  # noqa: E731
-    zeros = lambda u, p: (jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32))  # noqa: E731
-    update_norm, param_norm = jax.lax.cond(diagnostics, norms, zeros, updates, params)
+    # The update norm is taken from new - old params, not from ``updates``: an operand of the cond
+    # would be materialised, a full extra write and read of every parameter; this way XLA fuses
+    # the update into the parameter write. They differ by float rounding only.
+    norms = lambda new, old: (optax.tree.norm(jax.tree.map(jnp.subtract, new, old)), optax.tree.norm(new))  # noqa: E731
+    zeros = lambda new, old: (jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32))  # noqa: E731
+    update_norm, param_norm = jax.lax.cond(diagnostics, norms, zeros, params, state.params)
     metrics = {"loss": total, **terms, "grad_norm": optax.tree.norm(grads),
                "update_norm": update_norm, "param_norm": param_norm}
     lr = optim.applied_learning_rate(opt_state)  # the new state records the rate it just used
@@ -99,12 +130,17 @@ def train_step(state: TrainState, batch: Batch, key: jax.Array, diagnostics: jax
 
 
 def compile_train_step(cfg: Config, tx, mesh, state: TrainState, example: Batch, key: jax.Array):
-    """``train_step`` lowered and compiled for these shapes, state and batch donated."""
+    """``train_step`` lowered and compiled for these shapes, state and batch donated.
+
+    The state keeps the layout it has (``state`` may be arrays or ``abstract_train_state``):
+    replicated, or sharded over the mesh's ``fsdp`` axis; the batch is split over every device.
+    """
     repl, data_sharding = distributed.replicated(mesh), distributed.batch_sharded(mesh)
+    state_sharding = jax.tree.map(lambda a: a.sharding, state)
     step_fn = jax.jit(
         functools.partial(train_step, cfg=cfg, tx=tx),
-        in_shardings=(repl, data_sharding, repl, repl),
-        out_shardings=(repl, repl),
+        in_shardings=(state_sharding, data_sharding, repl, repl),
+        out_shardings=(state_sharding, repl),
         donate_argnums=(0, 1),
     )
     with warnings.catch_warnings():
@@ -135,6 +171,11 @@ def open_datasets(cfg: Config) -> Datasets:
         max_train_trajectories=cfg.data.max_train_trajectories,
     )
     return Datasets(train, train_traj, val_traj, scoring.open_eval_stores(cfg))
+
+
+def data_seed(cfg: Config) -> int:
+    """Seed of the training data order: ``train.data_seed``, or ``train.seed`` when that is -1."""
+    return cfg.train.seed if cfg.train.data_seed < 0 else cfg.train.data_seed
 
 
 def total_steps(cfg: Config, num_train_goals: int) -> int:
@@ -235,17 +276,20 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     """Train ``cfg`` into its run directory, evaluate on every eval split, return results.
 
     Stopped early by ``train.stop_after``, the result has ``stopped_at`` and no ``splits``.
+    Stopped by a preemption notice (SIGTERM, or a first Ctrl-C) after the step in flight, it
+    saves a checkpoint of that step and returns ``preempted_at`` (see ``preemption``).
     """
+    distributed.initialize(cfg.dist)  # first: a multi-process job must join before JAX starts
     run = check_run_dir(cfg)
     if run.finished:
         return _finished_results(run, cfg)
     data = open_datasets(cfg)
-    mesh = distributed.make_mesh()
+    mesh = distributed.make_mesh(fsdp=cfg.train.fsdp)
     local_batch = distributed.check_batch_size(cfg.train.batch_size, mesh)
     repl, data_sharding = distributed.replicated(mesh), distributed.batch_sharded(mesh)
 
     train_ds = pipeline.train_dataset(
-        data.train, cfg.sampler, seed=cfg.train.seed, batch_size=local_batch,
+        data.train, cfg.sampler, seed=data_seed(cfg), batch_size=local_batch,
         trajectories=data.train_trajectories,
         process_index=jax.process_index(), process_count=jax.process_count(),
         num_workers=cfg.data.num_workers, **scoring.pixel_kwargs(cfg, data.train),
@@ -255,13 +299,12 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     tx = optim.make_optimizer(cfg.optim, steps)
     iterator = iter(train_ds)
     example = pipeline.example_batch(data.train, cfg.sampler, local_batch, **scoring.pixel_kwargs(cfg, data.train))
-    ckpt = checkpointing.Checkpointer(run.path / "checkpoints")
+    ckpt = checkpointing.Checkpointer(run.path / "checkpoints", max_to_keep=cfg.train.keep_checkpoints)
     try:
         with one_off_setup():
             init_key, step_key = jax.random.split(jax.random.key(cfg.train.seed))
-            # Eager init, then replicate: jitting init costs seconds of compile for a one-off computation.
-            state = jax.device_put(create_train_state(init_key, example, cfg.model, tx), repl)
-            state, iterator = ckpt.restore_latest(state, iterator, cfg)
+            state = init_train_state(init_key, example, cfg.model, tx, mesh)
+            state, iterator = resume_or_init(ckpt, state, iterator, cfg)
     except BaseException:
         ckpt.close()
         raise
@@ -269,16 +312,19 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     run.write_config(cfg)  # the command is accepted: record what runs
 
     compiled = compile_train_step(cfg, tx, mesh, state, example, step_key)
-    show = cfg.train.progress if progress is None else progress
+    show = (cfg.train.progress if progress is None else progress) and distributed.is_primary()
     log = _TrainLog(run, cfg.train.batch_size, run_files.progress_bar(
         total=steps, initial=start, enabled=show, desc=cfg.train.name), start)
     val_set = pipeline.build_eval_set(
         data.train, cfg.sampler, seed=cfg.data.eval_seed, trajectories=data.val_trajectories
     ) if len(data.val_trajectories) else None
 
+    best = _best_checkpoint(run, cfg, val_set)
+
     def validate(step: int) -> dict:
         res = _evaluate(state, cfg, mesh, data.train, val_set)
         run.log({"step": step, "split": "val", **scoring.headline(res)})
+        best.offer(step, res, {"params": state.params, "batch_stats": state.batch_stats})
         return res
 
     end = min(steps, cfg.train.stop_after) if cfg.train.stop_after > 0 else steps
@@ -289,24 +335,32 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
         return (done % cfg.train.log_every == 0 or done == end
                 or bool(cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0))
 
+    stopped = end  # the step the loop reached: ``end``, or the step a preemption notice ended
     try:
-        for step in range(start, end):
-            done = step + 1
-            batch = distributed.to_global(next(iterator), data_sharding)
-            state, m = compiled(state, batch, step_key, report if reported(done) else quiet)
-            log.pending.append(m)
-            if done % cfg.train.log_every == 0 or done == end:
-                log.flush(done)
-            if val_set is not None and cfg.train.eval_every and done % cfg.train.eval_every == 0 and done < steps:
-                validate(done)
-            if cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0 and done < steps:
-                log.check(done)
-                ckpt.save(done, state, iterator, cfg)
-        log.check(end)
-        ckpt.save(end, state, iterator, cfg)
+        with preemption.notice() as notice:
+            for step in range(start, end):
+                done = step + 1
+                batch = distributed.to_global(next(iterator), data_sharding)
+                state, m = compiled(state, batch, step_key, report if reported(done) else quiet)
+                log.pending.append(m)
+                if done % cfg.train.log_every == 0 or done == end:
+                    log.flush(done)
+                if val_set is not None and cfg.train.eval_every and done % cfg.train.eval_every == 0 and done < steps:
+                    validate(done)
+                if cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0 and done < steps:
+                    log.check(done)
+                    ckpt.save(done, state, iterator, cfg)
+                if _stop_for_notice(notice, done, cfg.train.log_every):
+                    stopped = done
+                    log.flush(done)  # the partial log window too: the resumed run will not replay it
+                    break
+            log.check(stopped)
+            ckpt.save(stopped, state, iterator, cfg)
     finally:
         log.bar.close()
         ckpt.close()  # waits for a save in flight, so an error never leaves half a checkpoint
+    if stopped < end:
+        return _preempted(cfg, notice, stopped, steps, ckpt)
     if end < steps:
         print(f"{cfg.train.name}: stopped at step {end} of {steps} (train.stop_after={cfg.train.stop_after}); "
               "run the same command without train.stop_after (or with a larger one) to resume", flush=True)
@@ -325,4 +379,62 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
 
 def _evaluate(state: TrainState, cfg: Config, mesh, store: FeatureStore, eval_set) -> dict:
     variables = {"params": state.params, "batch_stats": state.batch_stats}
-    return scoring.score_eval_set(policy_predictor(variables, cfg, mesh), store, eval_set, cfg)
+    return scoring.score_eval_set(policy_predictor(variables, cfg, mesh), store, eval_set, cfg, across_processes=True)
+
+
+# ----------------------------------------------------------------------------- resume, preemption, best
+
+
+def resume_or_init(ckpt: checkpointing.Checkpointer, state: TrainState, iterator, cfg: Config):
+    """Where a run starts, in this order (the one place the precedence is decided):
+
+    1. this run's own newest intact checkpoint (state and data iterator; a damaged newest one
+       falls back to the previous with a warning, a checkpoint of another config is an error);
+    2. else ``train.init_from``: that finished run's final params and BatchNorm statistics
+       (``params.safetensors``, or its ``best/`` folder's) with the optimizer state, the step
+       and the data iterator fresh, as ``checkpointing.init_from_params`` checks;
+    3. else the fresh ``state`` (from scratch).
+
+    So a preempted fine-tuning run resumes from its own checkpoint and never re-applies
+    ``init_from``; ``init_from`` is not a resumable key (the params a run started from are part of
+    what it trains), so changing it on an existing run is a ``CheckpointMismatchError``.
+    """
+    state, iterator = ckpt.restore_latest(state, iterator, cfg)
+    if ckpt.latest_step() is not None or not cfg.train.init_from:
+        return state, iterator
+    state, digest = checkpointing.init_from_params(state, cfg.train.init_from)
+    print(f"{cfg.train.name}: fine-tuning from {checkpointing.init_source(cfg.train.init_from)} "
+          f"(params sha256 {digest[:12]}); optimizer and data order fresh", flush=True)
+    return state, iterator
+
+
+def _best_checkpoint(run: run_files.RunDir, cfg: Config, val_set) -> checkpointing.BestCheckpoint:
+    metric = cfg.train.best_metric
+    if metric and val_set is None:
+        warnings.warn(f"train.best_metric={metric}: no validation trajectories in {cfg.data.train_split} "
+                      "(data.val_fraction too small for this store); no best/ checkpoint is kept", stacklevel=2)
+        metric = ""
+    return checkpointing.BestCheckpoint(run.path, metric, writer=distributed.is_primary())
+
+
+def _stop_for_notice(notice: preemption.PreemptionNotice, done: int, every: int) -> bool:
+    """Whether the loop stops after step ``done`` for a preemption notice.
+
+    One process: as soon as the handler set the flag (a Python bool: reading it syncs nothing).
+    Several: every process must stop after the same step, or the next collective hangs on the
+    ones that went on, and a notice may reach one host only; so the processes compare their
+    flags every ``every`` steps (the log boundary, an all-gather of one bool) and all stop when
+    any was told to. A notice then waits at most ``every`` steps.
+    """
+    if jax.process_count() == 1:
+        return notice.requested
+    return done % every == 0 and distributed.any_process(notice.requested)
+
+
+def _preempted(cfg: Config, notice: preemption.PreemptionNotice, step: int, steps: int,
+               ckpt: checkpointing.Checkpointer) -> dict:
+    where = ckpt.directory / str(step)
+    what = notice.signal_name or "a preemption notice on another process"
+    print(f"{cfg.train.name}: {what} received: stopped at step {step} of {steps}, checkpoint saved "
+          f"at step {step} in {where}; run the same command to resume", flush=True)
+    return {"name": cfg.train.name, "preempted_at": step, "steps": steps, "checkpoint": str(where)}

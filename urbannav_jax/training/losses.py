@@ -14,6 +14,8 @@ Terms (names are the keys of the returned dict):
   heading  1 - mean cos(orientation_f, w_f - w_{f-1}) with w_0 the origin (the current pose),
            only when the model has an orientation head; this project's addition (weight
            ``w_heading``; 0 reproduces the authors' total)
+  diffusion  NoMaD's noise-prediction MSE, only when the outputs carry the noise pair
+           (model.policy=nomad_clip in train mode; weight ``w_diffusion``)
   total    the weighted sum
 """
 
@@ -88,11 +90,15 @@ def loss_terms(outputs: Any, batch: Any, cfg: LossConfig) -> dict[str, jax.Array
     if outputs.orientation is not None:
         headings = motion_headings(gt)
         terms["heading"] = _weighted_mean(1.0 - _mean_cos(outputs.orientation.astype(jnp.float32), headings), weight)
+    if getattr(outputs, "noise_pred", None) is not None:  # nomad_clip in train mode (models/nomad.py)
+        ndiff = outputs.noise_pred.astype(jnp.float32) - outputs.noise_target.astype(jnp.float32)
+        terms["diffusion"] = _weighted_mean(_per_sample(ndiff * ndiff), weight)
     return terms
 
 
 def loss_weights(cfg: LossConfig) -> dict[str, float]:
-    return {"reg": cfg.w_reg, "ori": cfg.w_ori, "arr": cfg.w_arr, "hall": cfg.w_hall, "heading": cfg.w_heading}
+    return {"reg": cfg.w_reg, "ori": cfg.w_ori, "arr": cfg.w_arr, "hall": cfg.w_hall, "heading": cfg.w_heading,
+            "diffusion": cfg.w_diffusion}
 
 
 def compute_losses(outputs: Any, batch: Any, cfg: LossConfig,

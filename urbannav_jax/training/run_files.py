@@ -6,10 +6,14 @@
                      results.json       metrics per split + SHA-256 digest of the final params
                      checkpoints/       orbax: train state + Grain iterator state
                      tables/            Table 1 / Table 3 as Markdown, CSV, LaTeX
+
+In a multi-process job every process computes the same values and process 0 alone writes them:
+``primary_only`` is that rule, applied to every write here (and to the main job's tables).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import sys
@@ -25,6 +29,7 @@ from safetensors.numpy import load_file, save_file
 from urbannav_jax import atomic
 from urbannav_jax import config as config_lib
 from urbannav_jax.errors import UserError
+from urbannav_jax.training import distributed
 
 PARAMS_FILE = "params.safetensors"
 RESULTS_FILE = "results.json"
@@ -35,8 +40,25 @@ class ParamsFileError(UserError, ValueError):
     """A run's params file that exists but cannot be read."""
 
 
+def primary_only(write):
+    """A write that runs on process 0 only; elsewhere a no-op returning None.
+
+    The processes of a job hold the same results (evaluation is gathered, params are global
+    arrays), so one writer suffices and no two processes race for a file on shared storage.
+    """
+
+    @functools.wraps(write)
+    def on_primary(*args, **kwargs):
+        if jax.process_index() == 0:
+            return write(*args, **kwargs)
+        return None
+
+    return on_primary
+
+
 def flatten_variables(variables: dict) -> dict[str, np.ndarray]:
-    flat = traverse_util.flatten_dict(jax.device_get(variables))
+    """Host numpy copies, "/"-joined keys. Collective in a multi-process job (every process calls it)."""
+    flat = traverse_util.flatten_dict(distributed.to_host(variables))
     return {"/".join(map(str, k)): np.ascontiguousarray(np.asarray(v)) for k, v in flat.items()}
 
 
@@ -58,6 +80,7 @@ class RunDir:
     def __init__(self, path: Path):
         self.path = Path(path)
 
+    @primary_only
     def write_config(self, cfg: config_lib.Config) -> None:
         """Record the resolved config. Called only once the resume check has passed and training
         is about to start, so a rejected command leaves an existing run directory untouched."""
@@ -83,16 +106,22 @@ class RunDir:
         saved = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
         return config_changes(saved, cfg)
 
+    @primary_only
     def log(self, record: dict[str, Any]) -> None:
         with open(self.path / "metrics.jsonl", "a", encoding="utf-8") as f:
             f.write(json.dumps(record, allow_nan=True) + "\n")
 
     def save_params(self, variables: dict) -> str:
+        """Write the final params (process 0); every process calls it and gets the digest."""
         flat = flatten_variables(variables)
         digest = params_digest(flat)
+        self._write_params(flat, digest)
+        return digest
+
+    @primary_only
+    def _write_params(self, flat: dict[str, np.ndarray], digest: str) -> None:
         with atomic.replacing(self.path / PARAMS_FILE) as tmp:
             save_file(flat, str(tmp), metadata={"sha256": digest})
-        return digest
 
     def load_variables(self) -> dict:
         path = self.path / PARAMS_FILE
@@ -105,6 +134,7 @@ class RunDir:
                                   "params were cut short or overwritten") from None
         return unflatten_variables(flat)
 
+    @primary_only
     def write_results(self, results: dict) -> None:
         atomic.write_text(self.path / RESULTS_FILE, json.dumps(results, indent=2, allow_nan=True))
 

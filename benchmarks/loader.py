@@ -1,0 +1,136 @@
+"""Does the Grain loader keep the train step fed? Loader samples/s against the step's, and the
+whole loop (loader + host->device + step) as training runs it.
+
+    python benchmarks/loader.py                                        # random store at official dims
+    python benchmarks/loader.py --store data/urbannav_synth/train --dims small --batch 64
+    python benchmarks/loader.py --batch 16 --precision bf16 --workers 0 2 --json /tmp/loader.json
+
+The loader is ``pipeline.train_dataset`` (the training program's), timed alone over ``--steps``
+batches; the step is ``benchmarks/train_step.py``'s (the compiled training step, fed a device
+batch per step); the loop feeds the step from the loader with no host sync until the end of the
+window, as ``loop.train_and_evaluate`` does. The loader should deliver at least ``--target`` (20)
+times what the step consumes, so that it costs the loop a few percent of one core at most.
+Without ``--store`` a random store at the dims' feature widths is written to a temporary
+directory (``--make`` trajectories x frames). Best of ``--repeats`` windows, spread and
+``/proc/loadavg`` printed: the machine may be shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import train_step as step_bench  # noqa: E402
+
+from urbannav_jax import atomic  # noqa: E402
+from urbannav_jax.config import SamplerConfig  # noqa: E402
+from urbannav_jax.data import pipeline  # noqa: E402
+from urbannav_jax.data.store import FeatureStore, StoreWriter, Target  # noqa: E402
+from urbannav_jax.training import distributed  # noqa: E402
+
+
+def make_random_store(path: Path, n_traj: int, frames: int, d_v: int, d_t: int, seed: int = 0) -> None:
+    """Wandering 0.28 m/s walks, random features, ~60 landmark instructions per trajectory."""
+    rng = np.random.default_rng(seed)
+    with StoreWriter(path, d_v=d_v, d_t=d_t, encoders={"visual": "random", "text": "random"},
+                     source={"benchmark": "benchmarks/loader.py"}, overwrite=True) as w:
+        for i in range(n_traj):
+            n = 5 * frames
+            yaw = np.cumsum(rng.normal(0, 0.02, n))
+            poses = np.zeros((n, 7))
+            poses[:, 0], poses[:, 2] = np.cumsum(0.056 * np.sin(yaw)), np.cumsum(0.056 * np.cos(yaw))
+            poses[:, 4], poses[:, 6] = np.sin(yaw / 2), np.cos(yaw / 2)
+            targets = [Target(int(t), f"walk to landmark {rng.integers(5000)}", float(rng.uniform(0, 20)),
+                              (0.0, 0.0, 10.0, 10.0)) for t in rng.integers(0, frames, 60)]
+            w.add_trajectory(f"bench_{i:05d}", poses, rng.normal(size=(frames, d_v)).astype(np.float32), targets)
+        w.finish(text_features=lambda s: rng.normal(size=(len(s), d_t)))
+
+
+def loader_window(it, steps: int, batch: int) -> float:
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        next(it)
+    return steps * batch / (time.perf_counter() - t0)
+
+
+def loop_window(it, step: step_bench.OurStep, steps: int) -> float:
+    t0 = time.perf_counter()
+    state = step.state
+    for _ in range(steps):
+        state, metrics = step.compiled(state, distributed.to_global(next(it), step.data_sharding), step.key,
+                                       step.quiet)
+    jax.block_until_ready((state, metrics))
+    step.state = state
+    return steps * step.batch / (time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--store", type=Path, help="a feature store (default: a random one at the dims' widths)")
+    ap.add_argument("--make", default="40x300", metavar="TxF", help="random store: trajectories x frames")
+    ap.add_argument("--fusion", default="mlp", choices=step_bench.FUSIONS)
+    ap.add_argument("--dims", default="official", choices=list(step_bench.DIMS))
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--precision", default="bf16", choices=["f32", "bf16"])
+    ap.add_argument("--workers", type=int, nargs="+", default=[0], help="Grain multiprocessing workers")
+    ap.add_argument("--steps", type=int, default=20, help="steps (batches) per timed window")
+    ap.add_argument("--loader-steps", type=int, default=200, help="batches per loader-only window")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--target", type=float, default=20.0, help="required loader / step ratio")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+
+    load_before = step_bench.loadavg()
+    with tempfile.TemporaryDirectory(prefix="loader_bench_") as tmp:
+        store_path = args.store
+        if store_path is None:
+            _, d_v, d_t = step_bench.DIMS[args.dims]
+            n_traj, frames = (int(x) for x in args.make.split("x"))
+            store_path = Path(tmp) / "store"
+            make_random_store(store_path, n_traj, frames, d_v, d_t)
+        store, sampler = FeatureStore.open(store_path), SamplerConfig()
+        print(f"{store_path}: {len(pipeline.GoalSource(store, sampler))} usable goals, D_v {store.d_v}, "
+              f"D_t {store.d_t}; loadavg {load_before}")
+        step = step_bench.build_ours(args.fusion, args.dims, args.batch, args.precision, (store.d_v, store.d_t))
+        rows = []
+        for workers in args.workers:
+            it = iter(pipeline.train_dataset(store, sampler, seed=0, batch_size=args.batch, num_workers=workers))
+            next(it)  # threads, workers, page cache
+            rates = {"loader": [], "step": [], "loop": []}
+            for _ in range(args.repeats):  # alternate, so a slow phase hits all three
+                rates["loader"].append(loader_window(it, args.loader_steps, args.batch))
+                rates["step"].append(args.steps * args.batch / step.window(args.steps))
+                rates["loop"].append(loop_window(it, step, args.steps))
+            best = {k: max(v) for k, v in rates.items()}
+            row = {"workers": workers, **{f"{k}_samples_s": v for k, v in best.items()},
+                   **{f"{k}_samples_s_worst": min(v) for k, v in rates.items()},
+                   "ratio": best["loader"] / best["step"], "loop_fraction_of_step": best["loop"] / best["step"]}
+            rows.append(row)
+            del it
+    load_after = step_bench.loadavg()
+    print(f"{args.fusion} {args.dims} B={args.batch} {args.precision}; best of {args.repeats} windows (worst); "
+          f"loadavg before {load_before}, after {load_after}")
+    print("| workers | loader samples/s | step samples/s | loop samples/s | loader / step | loop / step |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        ok = "ok" if r["ratio"] >= args.target else f"BELOW {args.target:g}x"
+        print(f"| {r['workers']} | {r['loader_samples_s']:,.0f} ({r['loader_samples_s_worst']:,.0f}) | "
+              f"{r['step_samples_s']:.1f} ({r['step_samples_s_worst']:.1f}) | {r['loop_samples_s']:.1f} "
+              f"({r['loop_samples_s_worst']:.1f}) | {r['ratio']:.0f}x {ok} | {r['loop_fraction_of_step']:.2f} |")
+    if args.json:
+        payload = {"store": str(args.store or f"random {args.make}"), "fusion": args.fusion, "dims": args.dims,
+                   "batch": args.batch, "precision": args.precision, "loadavg_before": load_before,
+                   "loadavg_after": load_after, "target_ratio": args.target, "results": rows}
+        atomic.write_text(args.json, json.dumps(payload, indent=2))
+
+
+if __name__ == "__main__":
+    main()
