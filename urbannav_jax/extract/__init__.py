@@ -27,17 +27,26 @@ trajectory. A resumed run feeds the device exactly the batches an uninterrupted 
 finished store is byte-identical (same manifest) when the batch size and devices are the same.
 Rerunning the same command resumes; other parameters are an error naming them (``--restart``
 discards the work directory). A finished store with the same parameters is left as it is.
+
+Sharding (``shards.py``, ``merge.py``): ``--shard I/N`` (0-based; without it, each of several
+``jax.distributed`` processes takes ``process_index/process_count``) encodes only job I's
+contiguous, frame-balanced share of each split's plan into ``<out>/<split>.part-I-of-N/``,
+resumable the same way; ``urbannav merge-stores --out OUT`` checks that the N parts make one
+complete run and assembles them into ``<out>/<split>/``, byte-identical to a single job's store.
+Run as several JAX processes, process 0 merges by itself once every process has finished.
 """
 
 from urbannav_jax.extract.assemble import REJECTED_BY_STORE
 from urbannav_jax.extract.cli import build_parser, main
 from urbannav_jax.extract.frames import decode_frame
+from urbannav_jax.extract.merge import MergeOptions, merge_parts
 from urbannav_jax.extract.options import ExtractError, ExtractOptions, SplitResult
 from urbannav_jax.extract.pipeline import extract
 from urbannav_jax.extract.plan import EXTRACTOR, WORK_SCHEMA, run_params
 from urbannav_jax.extract.runner import Encoders, ShardedVision, load_encoders
+from urbannav_jax.extract.shards import Shard, parse_shard
 from urbannav_jax.extract.workdir import Plan, WorkDir
 
-__all__ = ["EXTRACTOR", "REJECTED_BY_STORE", "WORK_SCHEMA", "Encoders", "ExtractError", "ExtractOptions", "Plan",
-           "ShardedVision", "SplitResult", "WorkDir", "build_parser", "decode_frame", "extract", "load_encoders",
-           "main", "run_params"]
+__all__ = ["EXTRACTOR", "REJECTED_BY_STORE", "WORK_SCHEMA", "Encoders", "ExtractError", "ExtractOptions",
+           "MergeOptions", "Plan", "Shard", "ShardedVision", "SplitResult", "WorkDir", "build_parser", "decode_frame",
+           "extract", "load_encoders", "main", "merge_parts", "parse_shard", "run_params"]

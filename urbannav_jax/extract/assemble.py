@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from contextlib import closing
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -23,14 +23,39 @@ from urbannav_jax.extract.runner import Encoders
 from urbannav_jax.official.layout import Kind, LayoutError, Problem, frame_name, read_trajectory
 from urbannav_jax.official.validate import ValidationError, ValidationReport
 
+if TYPE_CHECKING:
+    from urbannav_jax.encoders import TextEncoder
+
 # A trajectory the store writer refuses (e.g. a zero quaternion, which validation does not check).
 REJECTED_BY_STORE = "rejected_by_store"
 
 
-def assemble(job: SplitJob, encoders: Encoders, options: ExtractOptions,
-             failed: dict[str, list[Problem]]) -> tuple[FeatureStore, ValidationReport]:
-    """Stream the finished trajectories into the store, in split order; returns the final report."""
-    vision, text = encoders.vision, encoders.text
+class StoreEncoders(NamedTuple):
+    """What assembling a store needs of the encoders: the visual features' name and width, and the
+    text encoder (a merge of parts loads no vision encoder)."""
+
+    visual_name: str
+    d_v: int
+    text: TextEncoder
+
+    @classmethod
+    def of(cls, encoders: Encoders) -> StoreEncoders:
+        return cls(encoders.vision.name, encoders.vision.dim, encoders.text)
+
+
+class TrajectoryCache(Protocol):
+    """Where finished trajectories' features are: a ``WorkDir``, or the parts of a sharded run."""
+
+    def load_features(self, traj_id: str) -> np.ndarray: ...
+
+    def load_frames(self, traj_id: str) -> np.ndarray | None: ...
+
+
+def assemble(job: SplitJob, encoders: StoreEncoders, options: ExtractOptions, failed: dict[str, list[Problem]],
+             cache: TrajectoryCache | None = None) -> tuple[FeatureStore, ValidationReport]:
+    """Stream the finished trajectories (from ``cache``, default ``job.work``) into the store, in
+    split order; returns the final report."""
+    text, cache = encoders.text, job.work if cache is None else cache
     report = job.report
     rejected: dict[str, list[Problem]] = {}
     missing: list[Problem] = []  # frames found undecodable while encoding (validation's are reported)
@@ -42,13 +67,13 @@ def assemble(job: SplitJob, encoders: Encoders, options: ExtractOptions,
     bar = _TextProgress(options.progress, job.name)
     read = _catching(lambda t: read_trajectory(options.data_dir, t, pose_stride=options.pose_stride))
     reading = ordered_threaded_map(ids, read, workers=options.workers, buffer=4 * options.workers)
-    with StoreWriter(job.store_path, d_v=vision.dim, d_t=text.dim, pose_stride=options.pose_stride,
-                     encoders={"visual": vision.name, "text": text.name}, source=source, overwrite=True) as writer, \
-            closing(reading) as trajectories:
+    with StoreWriter(job.store_path, d_v=encoders.d_v, d_t=text.dim, pose_stride=options.pose_stride,
+                     encoders={"visual": encoders.visual_name, "text": text.name}, source=source,
+                     overwrite=True) as writer, closing(reading) as trajectories:
         for traj_id, tr in zip(ids, trajectories):
             if isinstance(tr, LayoutError):
                 raise ExtractError(f"{tr} (the dataset changed since validation; pass --restart)")
-            feats = job.work.load_features(traj_id)
+            feats = cache.load_features(traj_id)
             if len(feats) != tr.n_frames:
                 raise ExtractError(f"{tr.directory}: {tr.n_frames} frames, {len(feats)} when it was planned "
                                    "(the dataset changed since validation; pass --restart)")
@@ -61,7 +86,7 @@ def assemble(job: SplitJob, encoders: Encoders, options: ExtractOptions,
                 writer.add_trajectory(traj_id, tr.poses, np.where(valid[:, None], feats, 0),
                                       targets=[Target(*e) for e in tr.labels],
                                       frame_valid=None if valid.all() else valid.astype(np.uint8),
-                                      **_pixels(job.work.load_frames(traj_id)))
+                                      **_pixels(cache.load_frames(traj_id)))
             except StoreError as e:  # checked before anything is appended: the writer stays consistent
                 problem = Problem(REJECTED_BY_STORE, traj_id, "", "", str(e))  # type: ignore[arg-type]
                 if options.strict:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from urbannav_jax.extract.options import ExtractOptions
 from urbannav_jax.extract.pipeline import extract
+from urbannav_jax.extract.shards import parse_shard
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -71,12 +72,23 @@ def build_parser(prog: str = "python -m urbannav_jax.extract") -> argparse.Argum
     p.add_argument("--allow-missing-frames", action="store_true",
                    help="keep trajectories with undecodable frames; those frames get frame_valid=0")
     p.add_argument("--restart", action="store_true", help="discard unfinished work and rebuild existing stores")
+    p.add_argument("--shard", default=None, metavar="I/N",
+                   help="extract only job I's share of every split (0-based: 0 <= I < N, like jax.process_index(); "
+                        "e.g. --shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT with --array=0-(N-1)) into "
+                        "OUT/<split>.part-I-of-N/; then `urbannav merge-stores --out OUT` joins the parts")
+    p.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() first (SLURM, Open MPI or TPU detect the rest): each "
+                        "process then extracts its own shard, process_index/process_count, unless --shard is given")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
 
 def options_from_args(argv: Sequence[str] | None, parser: argparse.ArgumentParser) -> ExtractOptions:
     args = parser.parse_args(argv)
+    return _options(args, parser)
+
+
+def _options(args: argparse.Namespace, parser: argparse.ArgumentParser) -> ExtractOptions:
     splits: dict[str, Path] = {}
     for name, path in args.split:
         if name in splits:
@@ -87,13 +99,20 @@ def options_from_args(argv: Sequence[str] | None, parser: argparse.ArgumentParse
         out=args.out, crop=args.crop, resize=args.resize, pool_grid=args.pool_grid, batch_size=args.batch_size,
         text_batch_size=args.text_batch_size, dtype=args.dtype, strict=args.strict, workers=args.workers,
         restart=args.restart, allow_missing_frames=args.allow_missing_frames, image_check=args.images,
-        progress=not args.no_progress, frame_size=args.frame_size)
+        progress=not args.no_progress, frame_size=args.frame_size,
+        shard=None if args.shard is None else parse_shard(args.shard))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI entry point (``python -m urbannav_jax.extract``, ``urbannav extract``); returns the exit status."""
-    options = options_from_args(argv, build_parser())
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    options = _options(args, parser)
     os.environ.setdefault("TRANSFORMERS_VERBOSITY", "error")
+    if args.distributed:
+        import jax
+
+        jax.distributed.initialize()
     try:
         extract(options)  # user errors reach errors.run_command: one line, exit 2, --debug for the traceback
     except KeyboardInterrupt:

@@ -36,7 +36,10 @@ class PlanEncoding:
         self.frame_size = options.frame_size
         self.on_trajectory_done = on_trajectory_done
         self.done, self.failed = job.work.finished(self.plan, self.vision.dim)
-        self.todo = {k for k, t in enumerate(self.plan.traj_ids) if t not in self.done and t not in self.failed}
+        # A shard job encodes its members only, in the batches of the whole plan (shards.py).
+        mine = range(len(self.plan.traj_ids)) if job.members is None else job.members
+        ids = self.plan.traj_ids
+        self.todo = {k for k in mine if ids[k] not in self.done and ids[k] not in self.failed}
         self.offsets = self.plan.offsets
         self._features: dict[int, np.ndarray] = {}  # trajectory -> (F, dim) float16, while in flight
         self._stored: dict[int, np.ndarray] = {}  # trajectory -> (F, S, S, 3) uint8, while in flight

@@ -6,12 +6,16 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from urbannav_jax.data.store import FeatureStore
 from urbannav_jax.errors import UserError
 from urbannav_jax.official.layout import DEFAULT_POSE_STRIDE
 from urbannav_jax.official.splits import load_split
 from urbannav_jax.official.validate import ValidationReport
+
+if TYPE_CHECKING:
+    from urbannav_jax.extract.shards import Shard
 
 _SPLIT_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}")
 
@@ -43,16 +47,20 @@ class ExtractOptions:
     pose_stride: int = DEFAULT_POSE_STRIDE
     progress: bool = True
     frame_size: int | None = None  # also store each frame's pixels, S x S (the authors' view, frames.py)
+    # Extract only this job's share into <out>/<split>.part-I-of-N/ (shards.py); None: the whole
+    # split, or this process's share when several JAX processes run.
+    shard: Shard | None = None
 
 
 @dataclass(frozen=True)
 class SplitResult:
-    store: FeatureStore
+    store: FeatureStore | None  # None after a shard job: its part is at ``part`` (merge.py joins the parts)
     report: ValidationReport | None  # good = in the store; bad = every one skipped (None: no report file)
     frames_encoded: int  # by this run (0 when the store already existed)
     encode_seconds: float
     steady_frames_per_s: float  # after the first batch, which includes compilation (nan if < 2 batches)
     resumed_trajectories: int  # found finished in the work directory
+    part: Path | None = None  # a shard job's finished part
 
     @property
     def frames_per_s(self) -> float:
@@ -80,5 +88,7 @@ def check_inputs(options: ExtractOptions) -> None:
         raise ExtractError("--batch-size, --text-batch-size and --workers must be >= 1")
     if options.crop is None:
         raise ExtractError("--crop: a centre crop (h, w) is required (every batch has one frame size)")
+    if options.shard is not None and not 0 <= options.shard.index < options.shard.count:
+        raise ExtractError(f"--shard {options.shard.index}/{options.shard.count}: expected I/N with 0 <= I < N")
     if options.frame_size is not None and options.frame_size < 1:
         raise ExtractError(f"--frames: expected a positive pixel size (e.g. 224), got {options.frame_size}")

@@ -17,6 +17,7 @@ from urbannav_jax.data.store import MANIFEST, FeatureStore
 from urbannav_jax.extract.options import ExtractError, ExtractOptions
 from urbannav_jax.extract.parallel import ordered_threaded_map
 from urbannav_jax.extract.runner import Encoders
+from urbannav_jax.extract.shards import PartRecord, Shard, members, part_path, part_report_path
 from urbannav_jax.extract.workdir import Plan, WorkDir
 from urbannav_jax.official.layout import Kind, scan_frames
 from urbannav_jax.official.splits import load_split
@@ -37,6 +38,8 @@ class SplitJob:
     plan: Plan | None = None  # None: the store exists with these parameters, nothing to do
     report: ValidationReport | None = None
     resumed: bool = False
+    shard: Shard | None = None  # a shard job: ``work`` is its part, ``members`` its trajectories
+    members: tuple[int, ...] | None = None  # plan indices this job encodes; None: all
 
 
 def run_params(options: ExtractOptions, split: str, split_file: Path, encoders: Encoders) -> dict:
@@ -66,10 +69,12 @@ def differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
 
 def prepare(options: ExtractOptions, name: str, split_file: Path, encoders: Encoders) -> SplitJob:
     """Decide what a split needs; validates (and writes the report and work directory) only for a fresh plan."""
-    out = Path(options.out)
-    job = SplitJob(name, split_file, out / name, out / f"{name}.report.json",
-                   WorkDir(out / f".{name}.extract", options.frame_size),
-                   run_params(options, name, split_file, encoders))
+    out, shard = Path(options.out), options.shard
+    job = SplitJob(name, split_file, out / name,
+                   out / f"{name}.report.json" if shard is None else part_report_path(out, name, shard),
+                   WorkDir(out / f".{name}.extract" if shard is None else part_path(out, name, shard),
+                           options.frame_size),
+                   run_params(options, name, split_file, encoders), shard=shard)
     if options.restart:
         job.work.remove()
     if job.work.exists():  # before the store: a resumed --restart run replaces the store it finds
@@ -80,6 +85,7 @@ def prepare(options: ExtractOptions, name: str, split_file: Path, encoders: Enco
                                f"({'; '.join(diff)}); rerun with the original ones to resume it, or pass "
                                "--restart to discard it")
         job.plan, job.report, job.resumed = plan, report, True
+        _assign_shard(job, options, encoders)
         return job
     if not options.restart and (job.store_path / MANIFEST).is_file():
         built = FeatureStore.open(job.store_path).manifest.get("source", {}).get("extraction")
@@ -93,7 +99,17 @@ def prepare(options: ExtractOptions, name: str, split_file: Path, encoders: Enco
     if not job.plan.traj_ids:
         raise ExtractError(f"split {name}: no usable trajectory (see {job.report_path.with_suffix('.txt')})")
     job.work.create(job.params, job.plan, job.report)
+    _assign_shard(job, options, encoders)
     return job
+
+
+def _assign_shard(job: SplitJob, options: ExtractOptions, encoders: Encoders) -> None:
+    """A shard job's share of the plan; its ``shard.json`` is written (again) on every run."""
+    if job.shard is None:
+        return
+    job.members = tuple(members(job.plan.frame_counts, job.shard))
+    PartRecord(job.shard, tuple(job.plan.traj_ids[k] for k in job.members), options.strict,
+               options.text_batch_size, encoders.vision.batch_size).write(job.work.path)
 
 
 def _validate(options: ExtractOptions, job: SplitJob) -> tuple[Plan, ValidationReport]:

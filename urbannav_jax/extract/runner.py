@@ -46,6 +46,7 @@ class ShardedVision:
 
     def __init__(self, path: Path, *, preprocess: ImagePreprocess, dtype: str, pool_grid: tuple[int, int] | None,
                  batch_size: int, num_devices: int | None = None):
+        import jax
         import jax.numpy as jnp
 
         from urbannav_jax.encoders import dinov2
@@ -64,7 +65,7 @@ class ShardedVision:
         self.dtype, self.pool_grid = dtype, None if pool_grid is None else tuple(pool_grid)
         del named
 
-        self.mesh = make_mesh(num_devices)
+        self.mesh = make_mesh(num_devices) if jax.process_count() == 1 else _local_mesh(num_devices)
         self.devices = list(self.mesh.devices.flat)
         n = len(self.devices)
         self.batch_size = -(-batch_size // n) * n
@@ -85,6 +86,15 @@ class ShardedVision:
         if frames_BxHxWx3.shape[0] != self.batch_size:
             raise ValueError(f"ShardedVision: expected a batch of {self.batch_size} frames, got {frames_BxHxWx3.shape}")
         return self._forward(jax.device_put(frames_BxHxWx3, self._rows))
+
+
+def _local_mesh(num_devices: int | None) -> jax.sharding.Mesh:
+    """This process's own devices: with several JAX processes each one extracts its own shard
+    (shards.py), so its batches never cross to another process's devices."""
+    import jax
+
+    devices = jax.local_devices()
+    return jax.sharding.Mesh(np.asarray(devices[: num_devices or len(devices)]), ("data",))
 
 
 @dataclass

@@ -96,7 +96,8 @@ class WorkDir:
         self.traj_dir.mkdir(parents=True)
         atomic.write_text(self.plan_file, plan.to_json())
         atomic.write_text(self.validation_file, json.dumps(report.to_dict()))
-        atomic.write_text(self.params_file, json.dumps(params, indent=1, sort_keys=True))
+        # In run_params' key order: a merge of parts writes these into the manifest as a single job does.
+        atomic.write_text(self.params_file, json.dumps(params, indent=1))
 
     def load(self) -> tuple[dict, Plan, ValidationReport]:
         try:
