@@ -65,6 +65,8 @@ class Outputs(NamedTuple):
     arrival_logit (B,)         logit of "the goal is reached"
     features      (B, P, D_v)  hallucinated features of the next P frames, or None
     batch_stats   pytree       updated BatchNorm statistics when train=True, else the input ones
+    noise_pred    (B, P, 2)    model.policy=nomad_clip in train mode: the predicted diffusion noise,
+    noise_target  (B, P, 2)    and the noise it was made with (losses.py adds their MSE); else None
     """
 
     waypoints: jax.Array
@@ -72,6 +74,8 @@ class Outputs(NamedTuple):
     arrival_logit: jax.Array
     features: jax.Array | None
     batch_stats: Any
+    noise_pred: jax.Array | None = None
+    noise_target: jax.Array | None = None
 
 
 def _compute_dtype(cfg: ModelConfig) -> Any:
@@ -91,7 +95,7 @@ def uses_pose_token(cfg: ModelConfig) -> bool:
 
 def reads_pixels(cfg: ModelConfig) -> bool:
     """True for the variant that reads ``Batch.image`` (the pipeline must be asked for pixels)."""
-    return cfg.fusion == "film_image"
+    return cfg.fusion == "film_image" and cfg.policy == "urbannav"
 
 
 class UrbanNavPolicy(nn.Module):
@@ -273,6 +277,9 @@ def init(rng: jax.Array, example_batch: Any, cfg: ModelConfig) -> dict[str, Any]
     _check_inputs(obs, text, past, image, cfg)
     if len(shape("waypoints")) != 3 or shape("waypoints")[-1] != 2:
         raise ValueError(f"Batch.waypoints: expected (B, P, 2), got shape {shape('waypoints')}")
+    if cfg.policy != "urbannav":  # the paper's baselines (models/baselines.py)
+        from urbannav_jax.models import baselines
+        return baselines.init(rng, obs, text, shape("waypoints")[1], cfg)
     module = make_module(cfg, d_v=obs.shape[-1], d_t=text.shape[-1], context=obs.shape[1],
                          pred=shape("waypoints")[1])
     # Eager on purpose: XLA takes seconds to compile the threefry draws of a jitted init, while
@@ -284,7 +291,12 @@ def init(rng: jax.Array, example_batch: Any, cfg: ModelConfig) -> dict[str, Any]
 def apply(variables: dict[str, Any], batch: Any, cfg: ModelConfig, *, train: bool,
           rng: jax.Array | None = None) -> Outputs:
     """Run the policy on ``batch.obs``, ``batch.text``, ``batch.past`` and, for film_image,
-    ``batch.image`` (targets are not read)."""
+    ``batch.image`` (targets are not read, but by nomad_clip in train mode: its diffusion targets)."""
+    if cfg.policy != "urbannav":
+        from urbannav_jax.models import baselines
+        _check_inputs(batch.obs, batch.text, batch.past)
+        return baselines.forward(variables, batch.obs, batch.text, cfg, train=train, rng=rng,
+                                 waypoints=batch.waypoints)
     return forward(variables, batch.obs, batch.text, batch.past, cfg, train=train, rng=rng,
                    image=getattr(batch, "image", None))
 
@@ -295,6 +307,9 @@ def forward(variables: dict[str, Any], obs_BxCxDv: jax.Array, text_BxDt: jax.Arr
     """``apply`` on bare arrays (the export boundary). ``rng`` feeds dropout when training;
     ``image`` (B, S, S, 3) uint8 is read by film_image only."""
     _check_inputs(obs_BxCxDv, text_BxDt, past_BxCx2, image, cfg)
+    if cfg.policy != "urbannav":
+        from urbannav_jax.models import baselines
+        return baselines.forward(variables, obs_BxCxDv, text_BxDt, cfg, train=train, rng=rng)
     if not reads_pixels(cfg):
         image = None
     params = variables["params"]

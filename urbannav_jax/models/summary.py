@@ -97,8 +97,14 @@ def module_rows(tree: dict[str, Any], max_depth: int, prefix: str = "", depth: i
 def format_summary(cfg: config_lib.Config, widths: FeatureWidths, variables: dict[str, Any], max_depth: int) -> str:
     params, stats = variables["params"], variables.get("batch_stats", {})
     m = cfg.model
-    lines = [f"model.fusion={m.fusion}  attn_dim {m.attn_dim}  layers {m.num_layers}  heads {m.num_heads}  "
-             f"context {cfg.sampler.context}  pred {cfg.sampler.pred}",
+    if m.policy == "urbannav":
+        head = f"model.fusion={m.fusion}  attn_dim {m.attn_dim}  layers {m.num_layers}  heads {m.num_heads}  "
+    else:  # the paper's baselines (models/baselines.py): their own size keys
+        head = (f"model.policy={m.policy}  width {config_lib.baseline_width(m)}  layers {m.baseline_layers}  "
+                f"heads {m.baseline_heads}  ")
+        head += {"nomad_clip": f"unet_dims {list(m.unet_dims)}  ",
+                 "lelan": f"FiLM {m.lelan_blocks} x {m.lelan_channels}  "}.get(m.policy, "")
+    lines = [head + f"context {cfg.sampler.context}  pred {cfg.sampler.pred}",
              f"feature widths D_v {widths.d_v}, D_t {widths.d_t}: from {widths.source}", ""]
     rows = module_rows(params, max_depth)
     width = max([len("  " * r.depth + r.path) for r in rows] + [len("total (trainable)"), len("BatchNorm statistics")])
@@ -108,7 +114,8 @@ def format_summary(cfg: config_lib.Config, widths: FeatureWidths, variables: dic
         lines.append(f"{name:<{width}}  {r.params:>13,d}")
     lines.append(f"{'total (trainable)':<{width}}  {_size(params):>13,d}")
     if stats:
-        lines.append(f"{'BatchNorm statistics':<{width}}  {_size(stats):>13,d}  (not trained)")
+        label = "BatchNorm statistics" if m.policy != "nomad_clip" else "horizon buffer"  # NoMaD keeps P there
+        lines.append(f"{label:<{width}}  {_size(stats):>13,d}  (not trained)")
     return "\n".join(lines)
 
 
