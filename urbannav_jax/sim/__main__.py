@@ -1,0 +1,5 @@
+import sys
+
+from urbannav_jax.sim import main
+
+sys.exit(main())

@@ -1,0 +1,167 @@
+"""``urbannav closed-loop RUN_DIR``: drive a run's policy through the procedural cities.
+
+    urbannav closed-loop runs/urbannav_small --compare runs/urbannav_small_text_blind \
+        --episodes 12 --split seen unseen --out runs/urbannav_small/closed_loop
+
+Writes into ``--out`` (default ``RUN_DIR/closed_loop``): ``closed_loop.json`` (every score and
+the settings), ``conditions_<split>.{md,csv}``, ``decisions_<split>.{md,csv}``,
+``episodes.csv`` (one row per episode and method) and ``episodes.mp4`` (a top view of a few).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from urbannav_jax import atomic
+from urbannav_jax.errors import UserError
+from urbannav_jax.sim import episodes as episodes_lib
+from urbannav_jax.sim.agents import OracleDriver, PolicyDriver, RunPolicy, SimConfig
+from urbannav_jax.sim.rollout import EpisodeResult, run_episode
+from urbannav_jax.sim.scoring import breakdown, conditions_table, decisions_table, to_json
+from urbannav_jax.synth import language
+from urbannav_jax.synth.build import Encoders
+from urbannav_jax.tables import to_csv, to_markdown
+
+
+class ClosedLoopError(UserError, ValueError):
+    """A run directory or option the closed loop cannot use."""
+
+
+@dataclasses.dataclass
+class Method:
+    name: str
+    policy: RunPolicy | None  # None: the oracle
+    random_instruction: bool = False
+
+
+def load_policy(run_dir: Path) -> tuple[RunPolicy, object]:
+    """The run's policy and its config; the run must be trained on the embedded benchmark."""
+    from urbannav_jax.training.run_files import RunDir
+
+    if not (run_dir / "config.yaml").is_file() or not (run_dir / "params.safetensors").is_file():
+        raise ClosedLoopError(f"{run_dir}: expected a run directory with config.yaml and params.safetensors")
+    run = RunDir(run_dir)
+    cfg = run.config
+    if cfg.data.dataset != "urbannav_synth":
+        raise ClosedLoopError(f"{run_dir}/config.yaml: data.dataset={cfg.data.dataset!r}; the closed loop "
+                              "runs in the embedded benchmark's cities, expected 'urbannav_synth'")
+    pol = RunPolicy(cfg, run.load_variables(), cfg.synth.d_v, cfg.synth.d_t, text_blind=cfg.train.text_blind)
+    return pol, cfg
+
+
+def _driver(method: Method, ep, sim: SimConfig, enc: Encoders, synth_cfg, seed: int):
+    c = episodes_lib.city(synth_cfg, ep.split, ep.city_index)
+    if method.policy is None:
+        return OracleDriver(ep, sim, c)
+    text = ep.instruction
+    if method.random_instruction:  # another landmark of the same city, named by the same generator
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 7, *map(ord, ep.episode_id)]))
+        other = int(rng.integers(0, len(c.landmarks) - 1))
+        other += other >= ep.goal
+        text = language.instruction(c, other, rng, noisy=False)
+    feature = enc.text([text])[0]
+    size = method.policy.cfg.data.frame_size if method.policy.reads_pixels else None
+    return PolicyDriver(method.policy, sim, feature, size)
+
+
+def evaluate(methods: list[Method], eps: list, enc: Encoders, synth_cfg, sim: SimConfig, seed: int,
+             progress: bool = False) -> list[EpisodeResult]:
+    results = []
+    for m in methods:
+        for k, ep in enumerate(eps):
+            driver = _driver(m, ep, sim, enc, synth_cfg, seed)
+            results.append(run_episode(ep, m.name, driver, enc, synth_cfg, sim, seed))
+            if progress and (k + 1) % 10 == 0:
+                print(f"  {m.name}: {k + 1}/{len(eps)} episodes", flush=True)
+    return results
+
+
+def episodes_csv(eps: list, results: list[EpisodeResult]) -> str:
+    by_id = {e.episode_id: e for e in eps}
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["episode", "method", "split", "condition", "decisions", "outcome", "spl", "path_m",
+                "shortest_m", "final_distance_m", "steps", "instruction"])
+    for r in results:
+        e = by_id[r.episode_id]
+        w.writerow([r.episode_id, r.method, e.split, e.condition, e.decisions, r.outcome, f"{r.spl:.4f}",
+                    f"{r.path_m:.2f}", f"{r.shortest_m:.2f}", f"{r.final_distance_m:.2f}", r.steps, e.instruction])
+    return buf.getvalue()
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="urbannav closed-loop", description=__doc__.split("\n")[0])
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--compare", type=Path, nargs="*", default=[],
+                   help="more run directories (e.g. the text-blind control) driven on the same episodes")
+    p.add_argument("--episodes", type=int, default=12, help="episodes per split and condition")
+    p.add_argument("--split", nargs="+", default=list(episodes_lib.SPLITS), choices=episodes_lib.SPLITS)
+    p.add_argument("--conditions", nargs="+", default=list(episodes_lib.CONDITIONS),
+                   choices=episodes_lib.CONDITIONS)
+    p.add_argument("--no-oracle", action="store_true")
+    p.add_argument("--no-random-instruction", action="store_true")
+    p.add_argument("--no-pedestrian-collisions", action="store_true",
+                   help="pedestrians are seen but never end an episode (the walkers the policy learnt from "
+                        "never avoid them)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--video", type=int, default=4, help="episodes drawn into episodes.mp4 (0: none)")
+    p.add_argument("--out", type=Path, default=None)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.episodes < 1:
+        raise ClosedLoopError(f"--episodes {args.episodes}: expected an integer >= 1")
+    policy, cfg = load_policy(args.run_dir)
+    others = [(path, *load_policy(path)) for path in args.compare]
+    for path, _, c in others:
+        if c.synth != cfg.synth:
+            raise ClosedLoopError(f"{path}/config.yaml: its synth section differs from {args.run_dir}'s; "
+                                  "compared runs must share the benchmark")
+    name = cfg.train.name or args.run_dir.name
+    methods = [Method(name, policy)]
+    if not args.no_random_instruction:
+        methods.append(Method(f"{name} (random instruction)", policy, random_instruction=True))
+    methods += [Method(c.train.name or path.name, p) for path, p, c in others]
+    if not args.no_oracle:
+        methods.append(Method("oracle", None))
+    sim = SimConfig(pedestrians_collide=not args.no_pedestrian_collisions)
+    out = args.out or args.run_dir / "closed_loop"
+    t0 = time.perf_counter()
+    enc = Encoders.of(cfg.synth)
+    eps = [e for split in args.split for cond in args.conditions
+           for e in episodes_lib.episode_set(cfg.synth, split, cond, args.episodes, args.seed)]
+    print(f"closed loop: {len(eps)} episodes x {len(methods)} methods", flush=True)
+    results = evaluate(methods, eps, enc, cfg.synth, sim, args.seed, progress=True)
+    wall = time.perf_counter() - t0
+    bd = breakdown(eps, results)
+    for split in args.split:
+        for kind, table in (("conditions", conditions_table(bd, split)), ("decisions", decisions_table(bd, split))):
+            atomic.write_text(out / f"{kind}_{split}.md", to_markdown(table))
+            atomic.write_text(out / f"{kind}_{split}.csv", to_csv(table))
+            print(to_markdown(table))
+    atomic.write_text(out / "episodes.csv", episodes_csv(eps, results))
+    report = {"run_dir": str(args.run_dir), "compare": [str(p) for p in args.compare], "seed": args.seed,
+              "episodes_per_condition": args.episodes, "splits": args.split, "conditions": args.conditions,
+              "sim": dataclasses.asdict(sim), "scores": to_json(bd),
+              "wall_s": round(wall, 2), "wall_s_per_episode_run": round(wall / max(len(results), 1), 3)}
+    atomic.write_text(out / "closed_loop.json", json.dumps(report, indent=2, sort_keys=True) + "\n")
+    if args.video > 0:
+        from urbannav_jax.sim.video import write_video
+
+        by_id = {e.episode_id: e for e in eps}
+        picks = [r for r in results if r.method == name][: args.video]
+        items = [(episodes_lib.city(cfg.synth, by_id[r.episode_id].split, by_id[r.episode_id].city_index),
+                  by_id[r.episode_id], r) for r in picks]
+        write_video(out / "episodes.mp4", items, sim.substeps)
+    print(f"wrote {out} ({wall:.1f} s, {wall / max(len(results), 1):.2f} s per episode run)")
+    return 0

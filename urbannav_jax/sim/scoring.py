@@ -1,0 +1,97 @@
+"""Closed-loop metrics and their tables: success rate, SPL and collision rate per method, by
+condition (Normal / Noisy / Obstructed / Night, the layout of the paper's closed-loop tables) and
+by the number of intersection decisions on the route (0, 1, 2+)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from urbannav_jax.sim.episodes import BUCKETS, CONDITIONS, Episode
+from urbannav_jax.sim.rollout import EpisodeResult
+from urbannav_jax.tables import Column, Table
+
+
+@dataclass(frozen=True)
+class Score:
+    episodes: int
+    success: float  # rate in [0, 1]
+    spl: float
+    collision: float
+
+    def to_json(self) -> dict:
+        return {"episodes": self.episodes, "success": self.success, "spl": self.spl, "collision": self.collision}
+
+
+def score(results: Sequence[EpisodeResult]) -> Score:
+    if not results:
+        return Score(0, float("nan"), float("nan"), float("nan"))
+    return Score(len(results), float(np.mean([r.success for r in results])),
+                 float(np.mean([r.spl for r in results])), float(np.mean([r.collision for r in results])))
+
+
+def breakdown(episodes: Sequence[Episode], results: Sequence[EpisodeResult]) -> dict:
+    """{method: {split: {condition | "all": {bucket | "all": Score}}}}."""
+    by_id = {e.episode_id: e for e in episodes}
+    out: dict = {}
+    for method in dict.fromkeys(r.method for r in results):
+        rs = [r for r in results if r.method == method]
+        out[method] = {}
+        for split in dict.fromkeys(by_id[r.episode_id].split for r in rs):
+            cell: dict = {}
+            for cond in (*CONDITIONS, "all"):
+                sub = [r for r in rs if by_id[r.episode_id].split == split
+                       and (cond == "all" or by_id[r.episode_id].condition == cond)]
+                if not sub:
+                    continue
+                cell[cond] = {b: score([r for r in sub if by_id[r.episode_id].bucket == b]) for b in BUCKETS}
+                cell[cond]["all"] = score(sub)
+            out[method][split] = cell
+    return out
+
+
+def _pct(x: float) -> float:
+    return round(100.0 * x, 1) if np.isfinite(x) else float("nan")
+
+
+def conditions_table(bd: dict, split: str) -> Table:
+    """Rows: methods; column groups: conditions, each SR / SPL / collision in percent."""
+    conds = [c for c in CONDITIONS if any(c in bd[m].get(split, {}) for m in bd)]
+    cols = [Column("method", "method")]
+    for c in conds:
+        cols += [Column(f"{c}_sr", "SR", c.capitalize()), Column(f"{c}_spl", "SPL", c.capitalize()),
+                 Column(f"{c}_coll", "Coll", c.capitalize())]
+    rows = []
+    for m in bd:
+        cells: list = [m]
+        for c in conds:
+            s = bd[m].get(split, {}).get(c, {}).get("all")
+            cells += [float("nan")] * 3 if s is None else [_pct(s.success), _pct(s.spl), _pct(s.collision)]
+        rows.append(tuple(cells))
+    n = {c: next((bd[m][split][c]["all"].episodes for m in bd if c in bd[m].get(split, {})), 0) for c in conds}
+    return Table(tuple(cols), tuple(rows), caption=f"Closed loop, {split} cities: success rate (SR), SPL and "
+                 f"collision rate, percent; episodes per condition {n}")
+
+
+def decisions_table(bd: dict, split: str) -> Table:
+    """Rows: methods; column groups: decision buckets over all conditions, SR / SPL / n."""
+    cols = [Column("method", "method")]
+    for b in (*BUCKETS, "all"):
+        cols += [Column(f"d{b}_sr", "SR", f"{b} decisions"), Column(f"d{b}_spl", "SPL", f"{b} decisions"),
+                 Column(f"d{b}_n", "n", f"{b} decisions")]
+    rows = []
+    for m in bd:
+        cells: list = [m]
+        for b in (*BUCKETS, "all"):
+            s = bd[m].get(split, {}).get("all", {}).get(b)
+            cells += [float("nan")] * 3 if s is None else [_pct(s.success), _pct(s.spl), float(s.episodes)]
+        rows.append(tuple(cells))
+    return Table(tuple(cols), tuple(rows), caption=f"Closed loop, {split} cities, all conditions, by the "
+                 "number of intersection decisions on the route: SR and SPL in percent, n episodes")
+
+
+def to_json(bd: dict) -> dict:
+    return {m: {sp: {c: {b: s.to_json() for b, s in cell.items()} for c, cell in conds.items()}
+                for sp, conds in splits.items()} for m, splits in bd.items()}
