@@ -45,13 +45,13 @@ def _transfer_guard(request):
 
 # ----------------------------------------------------------------------------- skips that are counted
 
-PARITY_SKIP = "torch"  # the parity tests importorskip torch, the only optional test dependency
+PARITY_SKIP = "torch"  # the parity tests importorskip torch (jax2onnx, rosbags, onnx and chromium are optional too)
 
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
     # A skip caused by this project's own module failing to import would hide a broken module:
-    # such a skip becomes a failure. Only torch (the optional parity dependency) may be absent.
+    # such a skip becomes a failure. Only optional third-party tools (torch, jax2onnx, ...) may be absent.
     outcome = yield
     report = outcome.get_result()
     if report.skipped and call.excinfo is not None and "urbannav_jax" in str(call.excinfo.value):
@@ -66,3 +66,8 @@ def pytest_terminal_summary(terminalreporter):
         terminalreporter.write_line(
             f"{len(parity)} torch parity tests skipped: torch is not installed "
             "(pip install torch==2.13.0 runs them)")
+    onnx = [r for r in skipped if "jax2onnx" in str(r.longrepr)]
+    if onnx:
+        terminalreporter.write_line(
+            f"{len(onnx)} ONNX export tests skipped: jax2onnx is not installed "
+            "(pip install --no-deps jax2onnx==0.17.1 runs them)")

@@ -18,7 +18,8 @@ REFERENCE = REPO / "docs" / "REFERENCE.md"
 
 # A backticked path whose first segment is one of these starts at the repository root; any other
 # path is relative to urbannav_jax/ (docs/ARCHITECTURE.md, second paragraph).
-ROOT_NAMES = {"urbannav_jax", "train.py", "configs", "benchmarks", "tests", "docs", "README.md", "pyproject.toml"}
+ROOT_NAMES = {"urbannav_jax", "train.py", "configs", "benchmarks", "tests", "docs", "examples", "README.md",
+              "pyproject.toml"}
 
 # The section titles code cites as `docs/REFERENCE.md, "<Title>"`; renaming one breaks citations.
 REFERENCE_TITLES = (
