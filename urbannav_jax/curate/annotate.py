@@ -442,7 +442,7 @@ def annotate_dataset(data_dir: str | Path, cfg: CurateConfig, *, url: str | None
 def main(argv: list[str] | None = None) -> int:
     from urbannav_jax.curate.trajectories import load_curate_config
 
-    p = argparse.ArgumentParser(prog="python -m urbannav_jax.curate.annotate",
+    p = argparse.ArgumentParser(prog="urbannav annotate",
                                 description="Landmarks and instructions from a VLM -> label.json per trajectory.")
     p.add_argument("data_dir", type=Path, help="folder of trajectory folders (frames + traj_data.txt)")
     p.add_argument("--vlm", default=None, help="base URL of an OpenAI-compatible endpoint (default curate.vlm_url)")
