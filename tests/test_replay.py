@@ -12,15 +12,19 @@ import numpy as np
 import pytest
 from tiny_checkpoints import write_tiny_clip_text, write_tiny_dinov2
 
+from urbannav_jax.config import SynthConfig
 from urbannav_jax.data import geometry
 from urbannav_jax.data.store import FeatureStore
 from urbannav_jax.errors import UserError
 from urbannav_jax.replay import main as replay_main
 from urbannav_jax.replay import sources
 from urbannav_jax.runtime.controller import relative_xz
+from urbannav_jax.synth import ensure_benchmark
 
 ROOT = Path(__file__).resolve().parent.parent
-SYNTH = ROOT / "data" / "urbannav_synth" / "test_unseen"
+# A small embedded benchmark, built once for this module: long enough walks for windows at 77 s.
+SYNTH_CFG = SynthConfig(train_cities=1, walks_per_city=2, test_seen_walks_per_city=1, test_unseen_cities=1,
+                        test_unseen_walks_per_city=1, duration_s=100, city_blocks=3, d_v=24, d_t=16)
 D_V, D_T = 32, 16  # the tiny DINOv2's width and the tiny CLIP's projection
 
 
@@ -284,8 +288,16 @@ def test_bag_image_decoding_matches_the_pixels(tmp_path):
 # ----------------------------------------------------------------------------- the embedded benchmark
 
 
-def test_stored_poses_as_odometry_give_the_samplers_past_poses():
-    store = FeatureStore.open(SYNTH)
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory) -> Path:
+    """``<root>/urbannav_synth/{train,test_seen,test_unseen}``, the layout the main job builds."""
+    root = tmp_path_factory.mktemp("synth")
+    ensure_benchmark(root / "urbannav_synth", SYNTH_CFG)
+    return root
+
+
+def test_stored_poses_as_odometry_give_the_samplers_past_poses(synth_root):
+    store = FeatureStore.open(synth_root / "urbannav_synth" / "test_unseen")
     poses = store.poses_1hz(0)
     for s in (0, 30, 77):
         window, current = poses[s: s + 8], poses[s + 7]
@@ -293,12 +305,13 @@ def test_stored_poses_as_odometry_give_the_samplers_past_poses():
         assert relative_xz(planar, planar[-1]) == pytest.approx(geometry.planar_relative(window, current), abs=1e-6)
 
 
-def test_replay_a_stored_trajectory_draws_prediction_and_truth(tmp_path):
-    bundle = _bundle(tmp_path, 768, 512, ROOT / "data")
-    store = FeatureStore.open(SYNTH)
+def test_replay_a_stored_trajectory_draws_prediction_and_truth(tmp_path, synth_root):
+    bundle = _bundle(tmp_path, SYNTH_CFG.d_v, SYNTH_CFG.d_t, synth_root)
+    synth = synth_root / "urbannav_synth" / "test_unseen"
+    store = FeatureStore.open(synth)
     traj = store.traj_id(0)
     out = tmp_path / "out"
-    replay_main([str(bundle), "--store", str(SYNTH), "--trajectory", traj, "--goal", "1", "--start", "20",
+    replay_main([str(bundle), "--store", str(synth), "--trajectory", traj, "--goal", "1", "--start", "20",
                  "--out", str(out), "--max-steps", "5"])
     rows = read_csv(out / "commands.csv")
     assert len(rows) == 5 and all(math.isfinite(float(r["ade_steps"])) for r in rows)
@@ -308,7 +321,7 @@ def test_replay_a_stored_trajectory_draws_prediction_and_truth(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["instruction"] == store.instruction(int(store.target_instr[int(store.goal_target_offset[1])]))
     # an instruction string is encoded with the benchmark's own text projection
-    replay_main([str(bundle), "--store", str(SYNTH), "--trajectory", traj, "--instruction", "walk to the red cafe",
+    replay_main([str(bundle), "--store", str(synth), "--trajectory", traj, "--instruction", "walk to the red cafe",
                  "--out", str(tmp_path / "o2"), "--max-steps", "2", "--video", "none"])
     assert len(read_csv(tmp_path / "o2" / "commands.csv")) == 2
 
