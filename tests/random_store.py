@@ -25,6 +25,12 @@ def make_random_store(path: Path, *, n_traj: int = 12, frames: int = 80, d_v: in
     return FeatureStore.open(path)
 
 
+# Overrides for a tiny training run on make_dataset's store: seconds per run on two cores.
+TINY_TRAIN = ["model.attn_dim=16", "model.num_layers=1", "model.num_heads=2", "model.decoder_dims=16,8",
+              "train.batch_size=8", "train.log_every=2", "eval.batch_size=32", "train.progress=false",
+              "optim.lr=1e-3", "train.controls=[]", "eval.baselines=[]", "data.eval_splits=[test_unseen]"]
+
+
 def make_dataset(root: Path, splits=("train", "test_seen", "test_unseen"), **kw) -> Path:
     for i, split in enumerate(splits):
         make_random_store(root / split, seed=kw.pop("seed", 0) + i, **kw)

@@ -18,7 +18,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from random_store import make_dataset
+from random_store import TINY_TRAIN, make_dataset
 from safetensors.numpy import load_file
 
 from urbannav_jax import config as config_lib
@@ -28,9 +28,7 @@ from urbannav_jax.training import checkpointing, loop, optim, preemption, run_fi
 from urbannav_jax.training.checkpointing import CheckpointMismatchError, InitFromError
 
 REPO = Path(__file__).resolve().parent.parent
-TINY = ["model.attn_dim=16", "model.num_layers=1", "model.num_heads=2", "model.decoder_dims=16,8",
-        "train.batch_size=8", "train.log_every=2", "eval.batch_size=32", "train.progress=false",
-        "optim.lr=1e-3", "train.controls=[]", "eval.baselines=[]", "data.eval_splits=[test_unseen]"]
+TINY = TINY_TRAIN
 
 
 @pytest.fixture(scope="module")
