@@ -10,6 +10,11 @@ published anchors (docs/REFERENCE.md, 'Published numbers') follow the measured r
 named "<name> (published)"; a ``caption`` (the metric mode, what the anchors are) goes under the
 Markdown and into a LaTeX ``table`` float.
 The LaTeX needs ``\\usepackage{amssymb}`` for ``\\checkmark`` (Table 3 only).
+
+A metric may also be an :class:`Estimate` (a mean over seeds and the half-width of its 95%
+interval): Markdown "8.88 ± 0.12", LaTeX "$8.88 \\pm 0.12$", and in the CSV two columns, the
+mean under the metric's key and the half-width under ``<key>_ci95`` (only for a column that
+holds an Estimate, so a table of plain floats is unchanged). A NaN half-width (one seed) is a gap.
 """
 
 from __future__ import annotations
@@ -47,7 +52,17 @@ PUBLISHED_TABLE3: dict[str, dict] = {
     "UrbanNav": {"film": True, "hallucination": True, "metrics": PUBLISHED_TABLE1["UrbanNav"]["test_unseen"]},
 }
 
-Cell = str | float | bool | None  # str: a name; float: a metric (None/NaN = gap); bool: a checkmark
+
+@dataclass(frozen=True)
+class Estimate:
+    """A metric over seeds: the mean and the half-width of its 95% interval (NaN: no interval)."""
+
+    mean: float
+    half_width: float
+
+
+CI_SUFFIX = "_ci95"  # CSV column of an Estimate's half-width
+Cell = str | float | bool | Estimate | None  # str: a name; float: a metric (None/NaN = gap); bool: a checkmark
 
 
 @dataclass(frozen=True)
@@ -68,12 +83,15 @@ class Table:
 # ----------------------------------------------------------------------------- building
 
 
-def _metric_cells(metrics: Mapping[str, float], where: str) -> tuple[float | None, ...]:
+def _metric_cells(metrics: Mapping[str, float], where: str) -> tuple[float | Estimate | None, ...]:
     if not isinstance(metrics, Mapping):
         raise ValueError(f"tables: {where} is {type(metrics).__name__}, expected a metrics mapping")
-    cells = []
+    cells: list[float | Estimate | None] = []
     for key in METRICS:
         v = metrics.get(key)
+        if isinstance(v, Estimate):
+            cells.append(None if math.isnan(v.mean) else v)
+            continue
         if v is not None and (isinstance(v, bool) or not isinstance(v, numbers.Real)):
             raise ValueError(f"tables: {where}[{key!r}] = {v!r}, expected a number")
         cells.append(None if v is None or math.isnan(v) else float(v))
@@ -133,11 +151,15 @@ def table3(rows: Mapping[str, Mapping], include_published: bool = False, caption
 # ----------------------------------------------------------------------------- rendering
 
 
-def _cell(v: Cell, *, gap: str, yes: str, no: str, text=lambda s: s) -> str:
+def _cell(v: Cell, *, gap: str, yes: str, no: str, text=lambda s: s,
+          interval: tuple[str, str] = ("{mean} ± {half}", "{mean} ± {gap}")) -> str:
     if isinstance(v, bool):  # before numbers: bool is an int
         return yes if v else no
     if isinstance(v, str):
         return text(v)
+    if isinstance(v, Estimate):  # a NaN half-width (one seed) prints as a gap
+        fmt = interval[1] if math.isnan(v.half_width) else interval[0]
+        return fmt.format(mean=f"{v.mean:.2f}", half=f"{v.half_width:.2f}", gap=gap)
     return gap if v is None else f"{v:.2f}"
 
 
@@ -158,9 +180,19 @@ def to_markdown(t: Table) -> str:
 def to_csv(t: Table) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(c.key for c in t.columns)
-    for row in t.rows + t.reference_rows:
-        w.writerow(_cell(v, gap="", yes="1", no="0") for v in row)
+    rows = t.rows + t.reference_rows
+    with_ci = [any(isinstance(r[i], Estimate) for r in rows) for i in range(len(t.columns))]
+    w.writerow(k for c, ci in zip(t.columns, with_ci) for k in ((c.key, c.key + CI_SUFFIX) if ci else (c.key,)))
+
+    def cells(v: Cell, ci: bool) -> tuple[str, ...]:
+        if not ci:
+            return (_cell(v, gap="", yes="1", no="0"),)
+        if isinstance(v, Estimate):
+            return f"{v.mean:.2f}", "" if math.isnan(v.half_width) else f"{v.half_width:.2f}"
+        return _cell(v, gap="", yes="1", no="0"), ""
+
+    for row in rows:
+        w.writerow(s for v, ci in zip(row, with_ci) for s in cells(v, ci))
     return buf.getvalue()
 
 
@@ -179,7 +211,8 @@ def to_latex(t: Table) -> str:
         return " & ".join(cells) + r" \\"
 
     def body(rows) -> list[str]:
-        fmt = dict(gap="--", yes=r"$\checkmark$", no=r"$\times$", text=_latex_escape)
+        fmt = dict(gap="--", yes=r"$\checkmark$", no=r"$\times$", text=_latex_escape,
+                   interval=("${mean} \\pm {half}$", "${mean} \\pm$ {gap}"))
         return [line(_cell(v, **fmt) for v in row) for row in rows]
 
     # Runs of consecutive columns sharing a group become one \multicolumn with a \cline under it.
