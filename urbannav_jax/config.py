@@ -121,6 +121,10 @@ class ModelConfig:
     film: bool = True  # False: the current observation enters unmodulated (Table 3 ablation)
     film_blocks: int = 2  # residual FiLM blocks on the current CLS feature (models/layers.py FiLM)
     hallucination: bool = True  # False: no feature-hallucination head or loss (Table 3 ablation)
+    # a head on the decoder output that points at the instruction's goal, trained (loss.w_goal) where
+    # the goal is in view: a dense signal to tie the text to the landmark it names (docs/REFERENCE.md,
+    # "Losses"); not in the authors' model
+    goal_head: bool = False
     pose_token: bool = False  # film/cross_attention: append the past-pose token (mlp always has it)
     num_freqs: int = 6  # polar/Fourier embedding of the past poses
     fusion_norm: Literal["batch", "layer"] = "batch"  # authors: BatchNorm in the fusion MLP
@@ -171,6 +175,7 @@ class LossConfig:
     w_hall: float = 0.1
     w_heading: float = 1.0  # orientation head vs GT motion headings; 0 = the authors' loss exactly
     w_diffusion: float = 1.0  # model.policy=nomad_clip: noise-prediction MSE (NoMaD: 1 - alpha, alpha 1e-4)
+    w_goal: float = 1.0  # model.goal_head: 1 - cos(predicted, true goal direction), goals in view only
     reg_form: Literal["l1", "l2"] = "l1"  # code: L1; paper text: L2
     hall_form: Literal["mse", "l1"] = "mse"  # code: MSE; paper text: L1
 
@@ -216,6 +221,10 @@ class TrainConfig:
     # optimizer and data order fresh; "" = from scratch. Ignored once this run has its own checkpoint
     init_from: str = ""
     text_blind: bool = False  # zero the instruction features (the text-blind control)
+    # share of training samples whose start is drawn among the goal's decision windows (straight
+    # context, a turn ahead, the goal in view: data/sampling.py decision_starts) instead of
+    # uniformly; 0 = the authors' sampler. Evaluation sets are never reweighted.
+    decision_share: float = 0.0
     # "bf16": bfloat16 compute (model.dtype=bfloat16 follows), float32 params, optimizer state, loss
     # and metrics; "f32": float32 throughout. Setting either key sets both; contradicting them is an error.
     precision: Literal["f32", "bf16"] = "f32"
@@ -606,6 +615,7 @@ VALUE_RULES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "loss.w_hall": _NON_NEGATIVE,
     "loss.w_heading": _NON_NEGATIVE,
     "loss.w_diffusion": _NON_NEGATIVE,
+    "loss.w_goal": _NON_NEGATIVE,
     "optim.lr": _POSITIVE,
     "optim.weight_decay": _NON_NEGATIVE,
     "optim.warmup_steps": _NON_NEGATIVE,
@@ -614,6 +624,7 @@ VALUE_RULES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "optim.b2": _UNIT_OPEN,
     "optim.grad_clip": (_non_negative, ">= 0 (0 = off)"),
     "train.data_seed": ((lambda v: v >= -1), ">= -1 (-1 = train.seed)"),
+    "train.decision_share": _UNIT_CLOSED,
     "train.batch_size": _POSITIVE,
     "train.steps": (_non_negative, ">= 0 (0 = derive from train.epochs)"),
     "train.epochs": _POSITIVE,

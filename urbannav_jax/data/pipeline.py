@@ -33,7 +33,7 @@ from urbannav_jax import atomic
 from urbannav_jax.config import DataConfig, SamplerConfig
 from urbannav_jax.data.batch import Batch, stack_samples
 from urbannav_jax.data.frames import FrameSource, frame_source
-from urbannav_jax.data.sampling import SampleSpecs, build_sample, draw_spec, draw_specs, usable_goals
+from urbannav_jax.data.sampling import SampleSpecs, build_sample, decision_starts, draw_spec, draw_specs, usable_goals
 from urbannav_jax.data.store import FeatureStore, StoreError
 
 # ----------------------------------------------------------------------------- splits
@@ -92,13 +92,22 @@ def current_frame(frames: FrameSource, spec, cfg: SamplerConfig) -> np.ndarray:
 
 class SampleGoal(grain.transforms.RandomMap):
     """goal row -> one sample dict (+ its goal index), all randomness from Grain's per-element RNG;
-    with a frame source, the sample also carries its current frame's pixels."""
+    with a frame source, the sample also carries its current frame's pixels.
 
-    def __init__(self, store: FeatureStore, cfg: SamplerConfig, frames: FrameSource | None = None):
+    ``decision_share > 0``: a non-arrival sample of a goal that has decision windows
+    (``decision_starts``) takes its start among them with that probability; the extra draws are
+    made only then, so the default stream is the authors' sampler's, unchanged."""
+
+    def __init__(self, store: FeatureStore, cfg: SamplerConfig, frames: FrameSource | None = None,
+                 decisions: dict[int, np.ndarray] | None = None, decision_share: float = 0.0):
         self.store, self.cfg, self.frames = store, cfg, frames
+        self.decisions, self.decision_share = decisions or {}, float(decision_share)
 
     def random_map(self, goal_index, rng: np.random.Generator) -> dict[str, np.ndarray]:
         spec = draw_spec(self.store, int(goal_index), rng, self.cfg)
+        options = self.decisions.get(int(goal_index)) if self.decision_share > 0 else None
+        if options is not None and not spec.arrived and rng.random() < self.decision_share:
+            spec = spec._replace(start=int(options[rng.integers(0, len(options))]))
         sample = build_sample(self.store, spec, rng, self.cfg)
         sample["index"] = np.int64(goal_index)
         if self.frames is not None:
@@ -142,7 +151,8 @@ def example_batch(store: FeatureStore, sampler_cfg: SamplerConfig, batch_size: i
 def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int, batch_size: int,
                   trajectories: np.ndarray | None = None, process_index: int = 0, process_count: int = 1,
                   num_workers: int = 0, read_options: grain.ReadOptions | None = None,
-                  with_image: bool = False, frames: FrameSource | None = None) -> grain.IterDataset:
+                  with_image: bool = False, frames: FrameSource | None = None,
+                  decision_share: float = 0.0) -> grain.IterDataset:
     """Endless training batches: ``Batch`` of numpy arrays with ``batch_size`` rows (this
     process's part of the global batch ``batch_size * process_count``).
 
@@ -153,6 +163,7 @@ def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int,
     ``num_workers > 0`` adds Grain multiprocessing prefetch (same batches; the iterator state stays
     checkpointable); ``read_options`` default: ``DEFAULT_READ_OPTIONS``. ``with_image`` fills
     ``Batch.image`` from ``frames`` (default: ``data.frames=auto`` for this store).
+    ``decision_share``: see ``SampleGoal`` (``train.decision_share``).
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -169,9 +180,11 @@ def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int,
     # batch k of process p = rows [p*B, (p+1)*B) of global batch k. A job gets the batches (and the
     # per-element RNG, keyed by the global element index) of one process feeding every device.
     sample_seed = int(np.random.SeedSequence([seed, 0]).generate_state(1)[0])
+    decisions = decision_starts(store, source.goals, sampler_cfg) if decision_share > 0 else None
     ds = (ds.shuffle(seed=seed)
           .repeat(None)
-          .random_map(SampleGoal(store, sampler_cfg, _image_source(store, with_image, frames)), seed=sample_seed)
+          .random_map(SampleGoal(store, sampler_cfg, _image_source(store, with_image, frames),
+                                 decisions, decision_share), seed=sample_seed)
           .batch(batch_size, drop_remainder=True, batch_fn=_collate))
     if process_count > 1:  # lazy: a process samples only its own rows
         ds = ds[process_index::process_count]

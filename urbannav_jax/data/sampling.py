@@ -15,7 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from urbannav_jax.config import SamplerConfig
-from urbannav_jax.data.geometry import planar_relative
+from urbannav_jax.data.geometry import planar_relative, quat_to_matrix
 from urbannav_jax.data.store import FeatureStore
 
 
@@ -168,3 +168,54 @@ def build_sample(store: FeatureStore, spec: SampleSpec, noise_rng: np.random.Gen
         "goal": rel[-1].astype(np.float32),
         "step_scale": np.float32(scale),
     }
+
+
+# ----------------------------------------------------------------------------- decision windows
+
+PAST_STRAIGHT_DEG = 15.0  # the context walks straight on: heading changes at most this much over it
+FUTURE_TURN_DEG = 45.0  # ... and the horizon turns at least this much: a decision at an intersection
+GOAL_VIEW_DEG = 60.0  # the goal lies within this bearing of the current view axis (a 120 degree camera)
+GOAL_VIEW_M = 60.0  # ... and this close (farther landmarks are not resolved)
+
+
+def headings(poses_Nx7: np.ndarray) -> np.ndarray:
+    """(N,) unwrapped ground-plane heading of each camera's optical axis, radians: the z axis of
+    the pose's rotation projected on the x-z plane (the plane the waypoints live in)."""
+    forward = quat_to_matrix(np.asarray(poses_Nx7, dtype=np.float64)[:, 3:7])[:, :, 2]
+    return np.unwrap(np.arctan2(forward[:, 0], forward[:, 2]))
+
+
+def decision_starts(store: FeatureStore, goal_indices: np.ndarray, cfg: SamplerConfig) -> dict[int, np.ndarray]:
+    """For each goal row: the non-arrival starts the sampler may draw (``draw_spec``'s range) whose
+    window is a decision the instruction settles. The context is straight (heading change
+    <= PAST_STRAIGHT_DEG), the horizon turns (>= FUTURE_TURN_DEG between the current and the last
+    future pose), and the goal's position lies in the current camera's view (bearing <=
+    GOAL_VIEW_DEG, distance <= GOAL_VIEW_M; occlusion is not known from poses). Uniform starts
+    rarely land on such windows (4% of the embedded benchmark's), so a policy can learn to ignore
+    the instruction at the turns it matters for; ``train.decision_share`` draws from them more often.
+    Goals without such a window are absent from the result.
+    """
+    t, h = cfg.context, cfg.pred
+    out: dict[int, np.ndarray] = {}
+    cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for g in np.asarray(goal_indices, dtype=np.int64).reshape(-1):
+        traj, t_g = int(store.goal_traj[g]), int(store.goal_t[g])
+        if traj not in cache:
+            poses = store.poses_1hz(traj)
+            cache = {traj: (poses, headings(poses))}  # goals come grouped by trajectory
+        poses, yaw = cache[traj]
+        lo, hi = max(t_g - cfg.search_upper, t), t_g - cfg.search_lower
+        if lo > hi:
+            continue
+        start = np.arange(lo, hi + 1, dtype=np.int64) - t
+        cur = start + t - 1
+        past = np.abs(np.rad2deg(yaw[cur] - yaw[start]))
+        turn = np.abs(np.rad2deg(yaw[cur + h] - yaw[cur]))
+        rot = quat_to_matrix(poses[cur, 3:7])  # (n, 3, 3) camera-to-world
+        rel = np.einsum("nji,nj->ni", rot, poses[t_g, :3] - poses[cur, :3])[:, [0, 2]]  # goal, camera [x, z]
+        bearing = np.rad2deg(np.abs(np.arctan2(rel[:, 0], rel[:, 1])))
+        in_view = (rel[:, 1] > 0.5) & (bearing <= GOAL_VIEW_DEG) & (np.hypot(rel[:, 0], rel[:, 1]) <= GOAL_VIEW_M)
+        keep = (past <= PAST_STRAIGHT_DEG) & (turn >= FUTURE_TURN_DEG) & in_view
+        if keep.any():
+            out[int(g)] = start[keep]
+    return out

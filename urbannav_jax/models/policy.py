@@ -67,6 +67,8 @@ class Outputs(NamedTuple):
     batch_stats   pytree       updated BatchNorm statistics when train=True, else the input ones
     noise_pred    (B, P, 2)    model.policy=nomad_clip in train mode: the predicted diffusion noise,
     noise_target  (B, P, 2)    and the noise it was made with (losses.py adds their MSE); else None
+    goal          (B, 2)       model.goal_head: the direction of the instruction's goal in the
+                               current frame [x, z] (unnormalised; losses.py scores its cosine); else None
     """
 
     waypoints: jax.Array
@@ -76,6 +78,7 @@ class Outputs(NamedTuple):
     batch_stats: Any
     noise_pred: jax.Array | None = None
     noise_target: jax.Array | None = None
+    goal: jax.Array | None = None
 
 
 def _compute_dtype(cfg: ModelConfig) -> Any:
@@ -136,7 +139,10 @@ class UrbanNavPolicy(nn.Module):
         if not cfg.decoder_dims:
             raise ValueError("model.decoder_dims: expected at least one width, got ()")
         z = layers.MLPDecoder(tuple(cfg.decoder_dims), dtype, name="decoder")(out_BxLxA.reshape(b, length * a))
-        return (*self._heads(z), self._hallucinate(out_BxLxA, feature_start))
+        outs = (*self._heads(z), self._hallucinate(out_BxLxA, feature_start))
+        if cfg.goal_head:  # a fifth output only then: the four-output contract stays as it was
+            outs += (layers.Linear(2, dtype=dtype, name="goal_head")(z).astype(jnp.float32),)
+        return outs
 
     def _check_dims(self, obs: jax.Array, text: jax.Array, past: jax.Array) -> None:
         expected = {"obs": (self.context, self.d_v), "text": (self.d_t,), "past": (self.context, 2)}
@@ -337,7 +343,7 @@ def forward(variables: dict[str, Any], obs_BxCxDv: jax.Array, text_BxDt: jax.Arr
     except (flax.errors.ScopeParamShapeError, flax.errors.ScopeParamNotFoundError) as e:
         raise ValueError(f"these variables do not fit the batch or model config (obs {tuple(obs_BxCxDv.shape)}, "
                          f"text {tuple(text_BxDt.shape)}, fusion={cfg.fusion!r}): {e}") from None
-    return Outputs(*outs, batch_stats=batch_stats)
+    return Outputs(*outs[:4], batch_stats=batch_stats, goal=outs[4] if len(outs) > 4 else None)
 
 
 def count_params(params: Any) -> int:

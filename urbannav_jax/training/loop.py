@@ -293,6 +293,7 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
         trajectories=data.train_trajectories,
         process_index=jax.process_index(), process_count=jax.process_count(),
         num_workers=cfg.data.num_workers, **scoring.pixel_kwargs(cfg, data.train),
+        decision_share=cfg.train.decision_share,
     )
     num_goals = pipeline.num_usable_goals(data.train, cfg.sampler, data.train_trajectories)
     steps = total_steps(cfg, num_goals)

@@ -16,6 +16,9 @@ Terms (names are the keys of the returned dict):
            ``w_heading``; 0 reproduces the authors' total)
   diffusion  NoMaD's noise-prediction MSE, only when the outputs carry the noise pair
            (model.policy=nomad_clip in train mode; weight ``w_diffusion``)
+  goal     1 - cos(predicted goal direction, ``Batch.goal``), averaged over the samples whose goal
+           is in the current view (``goal_in_view``), only with ``model.goal_head`` (weight
+           ``w_goal``); this project's addition
   total    the weighted sum
 """
 
@@ -29,6 +32,7 @@ import jax.numpy as jnp
 import optax
 
 from urbannav_jax.config import LossConfig
+from urbannav_jax.data.sampling import GOAL_VIEW_DEG, GOAL_VIEW_M
 
 COS_EPS = 1e-8
 
@@ -90,15 +94,27 @@ def loss_terms(outputs: Any, batch: Any, cfg: LossConfig) -> dict[str, jax.Array
     if outputs.orientation is not None:
         headings = motion_headings(gt)
         terms["heading"] = _weighted_mean(1.0 - _mean_cos(outputs.orientation.astype(jnp.float32), headings), weight)
+    if getattr(outputs, "goal", None) is not None:
+        goal = jnp.asarray(batch.goal, jnp.float32)
+        cos = jnp.sum(outputs.goal * goal, -1) / (_norm(outputs.goal) * _norm(goal) + COS_EPS)
+        terms["goal"] = _weighted_mean(1.0 - cos, weight * goal_in_view(goal))
     if getattr(outputs, "noise_pred", None) is not None:  # nomad_clip in train mode (models/nomad.py)
         ndiff = outputs.noise_pred.astype(jnp.float32) - outputs.noise_target.astype(jnp.float32)
         terms["diffusion"] = _weighted_mean(_per_sample(ndiff * ndiff), weight)
     return terms
 
 
+def goal_in_view(goal_Bx2: jax.Array) -> jax.Array:
+    """(B,) 1.0 where the goal [x, z] (metres, current frame) is ahead, within GOAL_VIEW_DEG of the
+    view axis and GOAL_VIEW_M: only there can the frame show which way it lies."""
+    x, z = goal_Bx2[:, 0], goal_Bx2[:, 1]
+    bearing_ok = jnp.abs(x) <= z * jnp.tan(jnp.deg2rad(GOAL_VIEW_DEG))
+    return ((z > 0.5) & bearing_ok & (x * x + z * z <= GOAL_VIEW_M ** 2)).astype(jnp.float32)
+
+
 def loss_weights(cfg: LossConfig) -> dict[str, float]:
     return {"reg": cfg.w_reg, "ori": cfg.w_ori, "arr": cfg.w_arr, "hall": cfg.w_hall, "heading": cfg.w_heading,
-            "diffusion": cfg.w_diffusion}
+            "diffusion": cfg.w_diffusion, "goal": cfg.w_goal}
 
 
 def compute_losses(outputs: Any, batch: Any, cfg: LossConfig,
