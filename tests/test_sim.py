@@ -166,3 +166,20 @@ def test_a_pixel_policy_gets_the_benchmarks_drawn_frames(tmp_path):
                  "--no-random-instruction", "--video", "0", "--out", str(out)]) == 0
     rows = (out / "episodes.csv").read_text().splitlines()
     assert len(rows) == 2 and ",unseen,night," in rows[1]
+
+
+def test_decision_windows_score_the_chosen_splits_walks(tiny_run, tmp_path):
+    import json
+
+    from urbannav_jax.sim import decision_windows
+
+    out = tmp_path / "dw.json"
+    assert decision_windows.main([str(tiny_run), "--split", "train", "--walks", "2", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["split"] == "train" and report["windows"] > 0
+    for s in (report["tiny"], report["tiny (shuffled instructions)"]):
+        assert 0.0 <= s["turn_side_accuracy"] <= 1.0 and s["final_error_steps"] > 0
+    # the tiny unseen city's single 30 s walk has no decision: a clear error, not a NumPy one
+    with pytest.raises(decision_windows.ClosedLoopError, match="no decision windows"):
+        decision_windows.main([str(tiny_run), "--split", "test_unseen", "--out", str(tmp_path / "u.json")])
+    assert not (tmp_path / "u.json").exists()

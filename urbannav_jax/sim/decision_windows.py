@@ -4,10 +4,13 @@ side of the turn. Where the walkers' turns are set by the goal landmark, only th
 tells the side: a text-blind policy is at chance there, a policy that reads it is not.
 
     python -m urbannav_jax.sim.decision_windows runs/urbannav_small runs/urbannav_small_text_blind
+    python -m urbannav_jax.sim.decision_windows runs/urbannav_small --split train   # memorised?
 
 For each run: windows (current frame i, 8 past, 8 future at 1 Hz, the goal the sampler would
 pair: the next goal event at least 11 s ahead), turn-side accuracy (sign of the lateral offset
 of the last waypoint), final-waypoint error in steps, with the goal visible or not at frame i.
+``--split train`` scores the training walks: a policy that is as right there with shuffled
+instructions as with the true ones has memorised its walks' turns instead of reading the text.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from urbannav_jax.runtime import bundle
-from urbannav_jax.sim.cli import load_policy
+from urbannav_jax.sim.cli import ClosedLoopError, load_policy
 from urbannav_jax.synth.build import Encoders, split_trajectory
 from urbannav_jax.synth.render import landmark_visibility
 
@@ -56,19 +59,28 @@ def _windows(tr, enc, context: int, pred: int):
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m urbannav_jax.sim.decision_windows")
     p.add_argument("run_dirs", type=Path, nargs="+")
-    p.add_argument("--walks", type=int, default=8, help="test_unseen walks per city")
+    p.add_argument("--walks", type=int, default=8, help="walks per city")
+    p.add_argument("--split", choices=("test_unseen", "test_seen", "train"), default="test_unseen",
+                   help="whose walks: the unseen cities' (default) or the training cities' own or new ones")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     policies = [load_policy(d) for d in args.run_dirs]
     cfg = policies[0][1]
     enc = Encoders.of(cfg.synth)
     rows = []
-    for c in range(cfg.synth.test_unseen_cities):
-        for w in range(min(args.walks, cfg.synth.test_unseen_walks_per_city)):
-            rows += _windows(split_trajectory("test_unseen", cfg.synth, c, w, enc), enc,
+    cities, walks = {"test_unseen": (cfg.synth.test_unseen_cities, cfg.synth.test_unseen_walks_per_city),
+                     "test_seen": (cfg.synth.train_cities, cfg.synth.test_seen_walks_per_city),
+                     "train": (cfg.synth.train_cities, cfg.synth.walks_per_city)}[args.split]
+    for c in range(cities):
+        for w in range(min(args.walks, walks)):
+            rows += _windows(split_trajectory(args.split, cfg.synth, c, w, enc), enc,
                              cfg.sampler.context, cfg.sampler.pred)
+    if not rows:
+        raise ClosedLoopError(f"{args.run_dirs[0]}: no decision windows in the first {args.walks} {args.split} "
+                              "walks of each city (a straight context, then a turn of 45 degrees or more); "
+                              "give more --walks")
     obs, text, past, fut, vis = (np.stack([r[k] for r in rows]) for k in range(5))
-    report = {"windows": len(rows), "goal_visible_share": float(vis.mean())}
+    report = {"split": args.split, "windows": len(rows), "goal_visible_share": float(vis.mean())}
     rng = np.random.default_rng(0)
     shuffled = text[rng.permutation(len(text))]
     for d, (pol, _) in zip(args.run_dirs, policies):
