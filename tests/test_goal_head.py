@@ -22,7 +22,7 @@ def test_goal_head_is_off_by_default_and_adds_one_linear_layer():
     with_goal = policy.init(jax.random.key(0), batch, dataclasses.replace(SMALL, goal_head=True))
     assert "goal_head" not in plain["params"]
     extra = policy.count_params(with_goal["params"]) - policy.count_params(plain["params"])
-    assert extra == SMALL.decoder_dims[-1] * 2 + 2
+    assert extra == SMALL.attn_dim * 2 + 2  # film: on the modulated current-frame token
     assert policy.apply(plain, batch, SMALL, train=False).goal is None
     out = policy.apply(with_goal, batch, dataclasses.replace(SMALL, goal_head=True), train=False)
     assert out.goal.shape == (batch.obs.shape[0], 2) and out.goal.dtype == jnp.float32

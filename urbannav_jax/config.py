@@ -121,9 +121,9 @@ class ModelConfig:
     film: bool = True  # False: the current observation enters unmodulated (Table 3 ablation)
     film_blocks: int = 2  # residual FiLM blocks on the current CLS feature (models/layers.py FiLM)
     hallucination: bool = True  # False: no feature-hallucination head or loss (Table 3 ablation)
-    # a head on the decoder output that points at the instruction's goal, trained (loss.w_goal) where
-    # the goal is in view: a dense signal to tie the text to the landmark it names (docs/REFERENCE.md,
-    # "Losses"); not in the authors' model
+    # a head that points at the instruction's goal, trained (loss.w_goal) where the goal is in view; with
+    # fusion=film it reads the FiLM-modulated current frame alone, so only the text can tell it which
+    # landmark is meant (docs/REFERENCE.md, "Reading the instruction at decisions"); not the authors'
     goal_head: bool = False
     pose_token: bool = False  # film/cross_attention: append the past-pose token (mlp always has it)
     num_freqs: int = 6  # polar/Fourier embedding of the past poses

@@ -192,7 +192,8 @@ def decision_starts(store: FeatureStore, goal_indices: np.ndarray, cfg: SamplerC
     future pose), and the goal's position lies in the current camera's view (bearing <=
     GOAL_VIEW_DEG, distance <= GOAL_VIEW_M; occlusion is not known from poses). Uniform starts
     rarely land on such windows (4% of the embedded benchmark's), so a policy can learn to ignore
-    the instruction at the turns it matters for; ``train.decision_share`` draws from them more often.
+    the instruction at the turns it matters for; ``train.decision_share`` draws from them more often
+    (docs/REFERENCE.md, "Reading the instruction at decisions").
     Goals without such a window are absent from the result.
     """
     t, h = cfg.context, cfg.pred

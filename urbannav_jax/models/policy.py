@@ -119,8 +119,9 @@ class UrbanNavPolicy(nn.Module):
         self._check_dims(obs_BxCxDv, text_BxDt, past_BxCx2)
         cfg, dtype = self.cfg, self._dtype()
         obs, text = obs_BxCxDv.astype(dtype), text_BxDt.astype(dtype)  # features arrive as float16
+        goal_input = None  # what the goal head reads (model.goal_head)
         if cfg.fusion == "film":
-            tokens, feature_start = self._film_tokens(obs, text, train)
+            tokens, feature_start, goal_input = self._film_tokens(obs, text, train)
         elif cfg.fusion == "film_image":
             tokens, feature_start = self._film_image_tokens(obs, text, image_BxSxSx3, train)
         elif cfg.fusion == "mlp":
@@ -141,7 +142,11 @@ class UrbanNavPolicy(nn.Module):
         z = layers.MLPDecoder(tuple(cfg.decoder_dims), dtype, name="decoder")(out_BxLxA.reshape(b, length * a))
         outs = (*self._heads(z), self._hallucinate(out_BxLxA, feature_start))
         if cfg.goal_head:  # a fifth output only then: the four-output contract stays as it was
-            outs += (layers.Linear(2, dtype=dtype, name="goal_head")(z).astype(jnp.float32),)
+            # film: the head reads the FiLM-modulated current frame alone, before the past poses and
+            # the earlier frames join; from there the goal's side is found only by matching the
+            # text to what the frame shows (from the decoder output it is read off the path ahead)
+            head_in = z if goal_input is None else goal_input
+            outs += (layers.Linear(2, dtype=dtype, name="goal_head")(head_in).astype(jnp.float32),)
         return outs
 
     def _check_dims(self, obs: jax.Array, text: jax.Array, past: jax.Array) -> None:
@@ -201,7 +206,7 @@ class UrbanNavPolicy(nn.Module):
         enc = enc.reshape(enc.shape[0], -1)  # pose-major, as torch's .view(B, -1)
         return layers.Linear(self.cfg.attn_dim, dtype=self._dtype(), name="coord_compress")(enc)
 
-    def _film_tokens(self, obs: jax.Array, text: jax.Array, train: bool) -> tuple[jax.Array, int]:
+    def _film_tokens(self, obs: jax.Array, text: jax.Array, train: bool) -> tuple[jax.Array, int, jax.Array]:
         cfg = self.cfg
         current = layers.Linear(cfg.attn_dim, dtype=self._dtype(), name="current_proj")(obs[:, -1])
         if cfg.film:
@@ -210,7 +215,7 @@ class UrbanNavPolicy(nn.Module):
         if cfg.attn_dim != self.d_v:
             earlier = self._vision_compress(earlier)
         tokens = jnp.concatenate([current[:, None], earlier, self._text_token(text, train)[:, None]], axis=1)
-        return self._fuse(tokens, train), 1
+        return self._fuse(tokens, train), 1, current
 
     def _film_image_tokens(self, obs: jax.Array, text: jax.Array, image: jax.Array | None,
                            train: bool) -> tuple[jax.Array, int]:
