@@ -183,3 +183,12 @@ def test_decision_windows_score_the_chosen_splits_walks(tiny_run, tmp_path):
     with pytest.raises(decision_windows.ClosedLoopError, match="no decision windows"):
         decision_windows.main([str(tiny_run), "--split", "test_unseen", "--out", str(tmp_path / "u.json")])
     assert not (tmp_path / "u.json").exists()
+
+
+def test_a_pose_with_no_landmark_in_range_sees_none(enc):
+    # an agent that wanders far off the map: the scene has no landmark term, and no shape error
+    c = E.city(TINY, "seen", 0)
+    scene = enc.visual.scene(c, np.full((3, 2), 1e5), np.zeros(3), np.zeros(3))
+    assert scene.shape[0] == 3 and np.isfinite(scene).all()
+    feature = world.observe(enc, c, np.array([1e5, 1e5]), 0.0, 0.0, None, 0.0)
+    assert feature.shape == (TINY.d_v,) and np.isfinite(feature).all()

@@ -244,7 +244,8 @@ class SceneProjection:
         b_range = np.exp(-0.5 * ((logr[..., None] - RANGES) / RANGE_SIGMA) ** 2)  # (F, n, 3)
         prominence = np.clip(np.sqrt(lm.size[idx].prod(1)) / 6.0, 0.5, 2.0)
         weight = (vis * prominence)[..., None, None] * b_bear[..., :, None] * b_range[..., None, :]
-        weight = weight.reshape(*vis.shape, -1).transpose(0, 2, 1)  # (F, 7 * 3, n)
+        # explicit width: a view with no landmark in range has n = 0, where -1 cannot be inferred
+        weight = weight.reshape(*vis.shape, len(BEARINGS) * len(RANGES)).transpose(0, 2, 1)  # (F, 7 * 3, n)
         latent = self.concepts.landmark_latent(lm)[idx]  # (n, k)
         lm_block = (weight @ latent).reshape(len(xz_F), -1)  # (F, 21 * k), basis-major
 
