@@ -1,6 +1,6 @@
 """``urbannav benchmark``: train the plan's jobs (resumably), then write every table and figure.
 
-    urbannav benchmark --out runs/benchmark [--config F] [key=value ...] [--steps 2000] [--seeds 3]
+    urbannav benchmark --out runs/benchmark [--config F] [key=value ...] [--steps 1000] [--seeds 3]
                        [--only table1,table3,scaling,closed_loop] [--closed-loop-episodes 4] [--dry-run]
 
 Before any work and any write: the plan is built (every config validated), compared with
@@ -251,7 +251,8 @@ def _parser() -> argparse.ArgumentParser:
 
     p = cli._config_parser("urbannav benchmark", __doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("runs/benchmark"), help="output directory (default runs/benchmark)")
-    p.add_argument("--steps", type=int, default=2000, help="training steps per job (default 2000)")
+    p.add_argument("--steps", type=int, default=1000,
+                   help="training steps per job (default 1000: the whole plan in about an hour on 2 CPU cores)")
     p.add_argument("--seeds", type=int, default=3, help="seeds per method (train.seed = 0..N-1; default 3)")
     p.add_argument("--only", default=",".join(plan_lib.PARTS),
                    help=f"comma list of parts to run (default all: {','.join(plan_lib.PARTS)})")
