@@ -192,3 +192,10 @@ def test_a_pose_with_no_landmark_in_range_sees_none(enc):
     assert scene.shape[0] == 3 and np.isfinite(scene).all()
     feature = world.observe(enc, c, np.array([1e5, 1e5]), 0.0, 0.0, None, 0.0)
     assert feature.shape == (TINY.d_v,) and np.isfinite(feature).all()
+
+
+@pytest.mark.parametrize("flag, value", [("--arrival-threshold", "1.5"), ("--arrival-steps", "0")])
+def test_a_bad_arrival_rule_is_refused_before_any_episode(tiny_run, tmp_path, flag, value):
+    with pytest.raises(ClosedLoopError, match=flag):
+        main([str(tiny_run), flag, value, "--out", str(tmp_path / "cl")])
+    assert not (tmp_path / "cl").exists()

@@ -111,6 +111,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-pedestrian-collisions", action="store_true",
                    help="pedestrians are seen but never end an episode (the walkers the policy learnt from "
                         "never avoid them)")
+    p.add_argument("--arrival-threshold", type=float, default=SimConfig.arrival_threshold,
+                   help="the Navigator's arrival probability above which a step counts as arrived "
+                        f"(default {SimConfig.arrival_threshold})")
+    p.add_argument("--arrival-steps", type=int, default=SimConfig.arrival_steps,
+                   help=f"consecutive arrived steps before the agent stops (default {SimConfig.arrival_steps})")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--video", type=int, default=4, help="episodes drawn into episodes.mp4 (0: none)")
     p.add_argument("--out", type=Path, default=None)
@@ -134,7 +139,12 @@ def main(argv: list[str] | None = None) -> int:
     methods += [Method(c.train.name or path.name, p) for path, p, c in others]
     if not args.no_oracle:
         methods.append(Method("oracle", None))
-    sim = SimConfig(pedestrians_collide=not args.no_pedestrian_collisions)
+    if not 0.0 <= args.arrival_threshold < 1.0:
+        raise ClosedLoopError(f"--arrival-threshold {args.arrival_threshold}: expected a probability in [0, 1)")
+    if args.arrival_steps < 1:
+        raise ClosedLoopError(f"--arrival-steps {args.arrival_steps}: expected an integer >= 1")
+    sim = SimConfig(pedestrians_collide=not args.no_pedestrian_collisions, arrival_threshold=args.arrival_threshold,
+                    arrival_steps=args.arrival_steps)
     out = args.out or args.run_dir / "closed_loop"
     t0 = time.perf_counter()
     enc = Encoders.of(cfg.synth)
