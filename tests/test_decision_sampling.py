@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from random_store import make_random_store
+
 from urbannav_jax.config import SamplerConfig
 from urbannav_jax.data import pipeline
 from urbannav_jax.data.sampling import decision_starts, headings, usable_goals

@@ -8,9 +8,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from test_losses import make_case
 from test_policy import SMALL, make_batch
+
 from urbannav_jax.config import LossConfig
 from urbannav_jax.models import policy
 from urbannav_jax.training import losses
