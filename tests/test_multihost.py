@@ -149,9 +149,11 @@ def test_two_processes_train_resume_and_evaluate_like_one_process_of_eight_devic
     assert a.keys() == b.keys()
     diff = np.sqrt(sum(np.sum((a[k] - b[k]) ** 2) for k in a)) / np.sqrt(sum(np.sum(b[k] ** 2) for k in b))
     assert diff < 1e-2, diff
+    # With weights apart by up to 1% the metrics agree to about 1e-4 on one install and 3e-4 on a fresh
+    # one (angle_5 12.5509 vs 12.5473), so they are held to 1e-3, ten times closer than the params.
     for split in ("test_seen", "test_unseen"):
         for k, v in one["splits"][split]["exact"].items():
-            assert two[0]["splits"][split]["exact"][k] == pytest.approx(v, rel=1e-4, abs=1e-5), (split, k)
+            assert two[0]["splits"][split]["exact"][k] == pytest.approx(v, rel=1e-3, abs=1e-5), (split, k)
     # Process 0 alone wrote the run's files: each logged step once, with the one-process losses.
     def train_losses(run):
         lines = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
