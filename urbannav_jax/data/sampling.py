@@ -198,13 +198,12 @@ def decision_starts(store: FeatureStore, goal_indices: np.ndarray, cfg: SamplerC
     """
     t, h = cfg.context, cfg.pred
     out: dict[int, np.ndarray] = {}
-    cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    loaded = -1  # goals come grouped by trajectory: each trajectory's poses are read once
     for g in np.asarray(goal_indices, dtype=np.int64).reshape(-1):
         traj, t_g = int(store.goal_traj[g]), int(store.goal_t[g])
-        if traj not in cache:
-            poses = store.poses_1hz(traj)
-            cache = {traj: (poses, headings(poses))}  # goals come grouped by trajectory
-        poses, yaw = cache[traj]
+        if traj != loaded:
+            poses, loaded = store.poses_1hz(traj), traj
+            yaw = headings(poses)
         lo, hi = max(t_g - cfg.search_upper, t), t_g - cfg.search_lower
         if lo > hi:
             continue

@@ -21,13 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from urbannav_jax.data.sampling import FUTURE_TURN_DEG, PAST_STRAIGHT_DEG
 from urbannav_jax.runtime import bundle
 from urbannav_jax.sim.cli import ClosedLoopError, load_policy
 from urbannav_jax.synth.build import Encoders, split_trajectory
 from urbannav_jax.synth.render import landmark_visibility
-
-PAST_STRAIGHT_DEG = 15.0
-FUTURE_TURN_DEG = 45.0
 
 
 def _relative(p: np.ndarray, origin: np.ndarray, yaw: float, scale: float) -> np.ndarray:
