@@ -11,7 +11,7 @@ from urbannav_jax.config import SynthConfig
 from urbannav_jax.runtime.controller import Command, Pose2D, integrate
 from urbannav_jax.sim import episodes as E
 from urbannav_jax.sim import world
-from urbannav_jax.sim.agents import OracleDriver, PolicyDriver, SimConfig
+from urbannav_jax.sim.agents import OracleDriver, PolicyDriver, SimConfig, steps_after_arrival
 from urbannav_jax.sim.cli import ClosedLoopError, main
 from urbannav_jax.sim.rollout import EpisodeResult, run_episode, spl
 from urbannav_jax.synth.build import Encoders, split_trajectory
@@ -40,6 +40,56 @@ def test_oracle_reaches_the_goal_on_a_fixed_episode_set(enc):
     assert all(r.path_m > 0.8 * r.shortest_m for r in results if r.success)
 
 
+def test_routes_never_come_back_through_a_corner():
+    for split in E.SPLITS:
+        for e in E.episode_set(TINY, split, "obstructed", 8, 0):  # unseen 5 used to turn back
+            corners = [tuple(np.round(v, 6)) for v in e.route[1:-1]]
+            assert len(set(corners)) == len(corners), (e.episode_id, e.route)
+
+
+def _oncoming(c, ep, ahead_m: float, speed: float = 1.2):
+    """One pedestrian on the walking line of the start's block face, ``ahead_m`` in front of the
+    start at t = 0 and walking towards it."""
+    from urbannav_jax.synth.city import Pedestrians
+
+    i = int(np.searchsorted(c.xs, ep.start_xz[0])) - 1
+    j = int(np.searchsorted(c.zs, ep.start_xz[1])) - 1
+    x0, z0 = c.xs[i] + c.walk_inset, c.zs[j] + c.walk_inset
+    x1, z1 = c.xs[i + 1] - c.walk_inset, c.zs[j + 1] - c.walk_inset
+    w, d = x1 - x0, z1 - z0
+    ahead = np.array([math.sin(ep.start_psi), math.cos(ep.start_psi)])
+    x, z = ep.start_xz + ahead_m * ahead
+    # Arc length along the loop (counter-clockwise from (x0, z0), as Pedestrians.positions walks it)
+    # and the loop's direction there.
+    sides = [(abs(z - z0), x - x0, (1, 0)), (abs(x - x1), w + z - z0, (0, 1)),
+             (abs(z - z1), w + d + x1 - x, (-1, 0)), (abs(x - x0), 2 * w + d + z1 - z, (0, -1))]
+    _, u, way = min(sides, key=lambda t: t[0])
+    v = -speed if np.dot(way, ahead) > 0 else speed
+    return Pedestrians(rect=np.array([[x0, z0, x1, z1]]), speed=np.array([v]), phase=np.array([u - v * ep.clock]))
+
+
+def test_the_oracle_steps_aside_for_a_pedestrian_walking_its_line(enc, monkeypatch):
+    from urbannav_jax.sim import rollout
+
+    ep = next(e for e in (E.draw_episode(TINY, "seen", "normal", i, 0) for i in range(40))
+              if np.linalg.norm(e.route[1] - e.route[0]) >= 25.0)
+    c = E.city(TINY, "seen", ep.city_index)
+    one = _oncoming(c, ep, ahead_m=12.0)
+    lone = dataclasses.replace(c, pedestrians=one)
+    monkeypatch.setattr(rollout, "city", lambda *args: lone)
+    sim = SimConfig()
+    r = run_episode(ep, "oracle", OracleDriver(ep, sim, lone), enc, TINY, sim, 0)
+    assert r.outcome == "success"
+    dt = 1.0 / (sim.obs_hz * sim.substeps)
+    times = ep.clock + dt * np.arange(len(r.path))
+    gap = np.linalg.norm(one.positions(times)[:, 0] - r.path, axis=1)
+    assert 2 * sim.body_radius_m < gap.min() < 3.0  # it met the pedestrian, and passed it
+    # Walking the line at the walkers' pace without stepping aside would have hit it.
+    ahead = np.array([math.sin(ep.start_psi), math.cos(ep.start_psi)])
+    line = ep.start_xz + (sim.step_length_m * (times - ep.clock))[:, None] * ahead
+    assert np.linalg.norm(one.positions(times)[:, 0] - line, axis=1).min() < 2 * sim.body_radius_m
+
+
 def test_buildings_and_pedestrians_are_collisions():
     c = E.city(TINY, "seen", 0)
     centre = np.array([(c.xs[0] + c.xs[1]) / 2, (c.zs[0] + c.zs[1]) / 2])
@@ -54,6 +104,48 @@ def test_buildings_and_pedestrians_are_collisions():
     assert world.hit_pedestrian(c, q[3] + np.array([0.3, 0.0]), clock, 0.5) >= 0
     far = np.array([-500.0, -500.0])
     assert world.hit_pedestrian(c, far, clock, 0.5) == -1
+
+
+def test_a_pedestrian_contact_counts_when_the_agent_drives_into_it():
+    from urbannav_jax.sim.rollout import _pedestrian_collision
+
+    c = E.city(TINY, "seen", 0)
+    clock = 50.0
+    ped = c.pedestrians.positions(np.array([clock]))[0, 0]
+    psi = 0.3  # faces (sin psi, cos psi)
+    ahead = np.array([math.sin(psi), math.cos(psi)])
+    walking, standing = Command(1.2, 0.0), Command(0.0, 0.4)
+
+    def hit(xz, command, rule="at_fault"):
+        return _pedestrian_collision(c, xz, psi, command, clock, SimConfig(pedestrian_collisions=rule))
+
+    behind_it, in_front_of_it = ped - 0.3 * ahead, ped + 0.3 * ahead  # the pedestrian ahead / behind
+    assert hit(behind_it, walking)
+    assert not hit(behind_it, standing)  # it walked into an agent standing still
+    assert not hit(in_front_of_it, walking)  # it caught up with the agent from behind
+    assert hit(in_front_of_it, walking, "any") and hit(behind_it, standing, "any")
+    assert not hit(behind_it, walking, "none")
+    assert not hit(ped + np.array([5.0, 5.0]), walking, "any")  # nobody there
+    with pytest.raises(ValueError, match="pedestrian_collisions"):
+        SimConfig(pedestrian_collisions="sometimes")
+
+
+def test_after_the_arrival_rule_fires_the_agent_drives_on_to_the_labels_goal_frame():
+    """An arrived sample's current frame is pred + 1 frames before its goal frame: a policy that
+    reports arrival from its first frame on is driven pred + 1 steps, then stops."""
+    from types import SimpleNamespace
+
+    sim, pred = SimConfig(), 8
+    driver = PolicyDriver.__new__(PolicyDriver)
+    streak = iter(range(1, 100))
+    driver.nav = SimpleNamespace(step=lambda **_: SimpleNamespace(
+        arrived_streak=next(streak), command=Command(1.3, 0.0), arrival_prob=0.9))
+    driver.arrival_steps, driver.countdown = sim.arrival_steps, None
+    driver.horizon = steps_after_arrival(pred, sim)  # as PolicyDriver.__init__ sets it
+    moves = 0
+    while not driver.act(None, None, None)[1]:
+        moves += 1
+    assert moves == pred + 1
 
 
 class _Reckless(PolicyDriver):
@@ -73,7 +165,7 @@ class _Reckless(PolicyDriver):
 
 def test_a_run_into_a_building_ends_the_episode(enc):
     ep = E.draw_episode(TINY, "seen", "normal", 0, 0)
-    r = run_episode(ep, "reckless", _Reckless(), enc, TINY, SimConfig(pedestrians_collide=False), 0)
+    r = run_episode(ep, "reckless", _Reckless(), enc, TINY, SimConfig(pedestrian_collisions="none"), 0)
     assert r.outcome == "building" and not r.success and r.collision and r.spl == 0.0
     c = E.city(TINY, "seen", ep.city_index)
     assert world.hits_building(c, r.path[-1], SimConfig().body_radius_m)
@@ -194,8 +286,55 @@ def test_a_pose_with_no_landmark_in_range_sees_none(enc):
     assert feature.shape == (TINY.d_v,) and np.isfinite(feature).all()
 
 
-@pytest.mark.parametrize("flag, value", [("--arrival-threshold", "1.5"), ("--arrival-steps", "0")])
+@pytest.mark.parametrize("flag, value", [("--arrival-threshold", "1.5"), ("--arrival-steps", "0"),
+                                         ("--drive-on", "soon"), ("--drive-on", "-3")])
 def test_a_bad_arrival_rule_is_refused_before_any_episode(tiny_run, tmp_path, flag, value):
     with pytest.raises(ClosedLoopError, match=flag):
         main([str(tiny_run), flag, value, "--out", str(tmp_path / "cl")])
     assert not (tmp_path / "cl").exists()
+
+
+class _ConstantArrival:
+    """A run's policy (its config) whose arrival head says ``prob`` on every window."""
+
+    def __init__(self, cfg, prob: float):
+        self.cfg, self.prob = cfg, prob
+
+    def __call__(self, **inputs):
+        from urbannav_jax.runtime import bundle
+
+        n = len(inputs[bundle.OBS_FEATURES])
+        assert inputs[bundle.OBS_FEATURES].shape[1] == inputs[bundle.PAST_POSES].shape[1] == self.cfg.sampler.context
+        np.testing.assert_allclose(inputs[bundle.PAST_POSES][:, -1], 0.0, atol=1e-6)  # the current frame's own
+        return {bundle.ARRIVAL_PROB: np.full(n, self.prob, np.float32)}
+
+
+def test_drive_on_is_calibrated_on_the_training_walks(tiny_run, enc):
+    from urbannav_jax.sim.arrival import calibrate
+    from urbannav_jax.training.run_files import RunDir
+
+    cfg = RunDir(tiny_run).config
+    sim, look_back = SimConfig(), 12  # the tiny walks last 30 s
+    always = calibrate(_ConstantArrival(cfg, 0.9), enc, sim, walks_per_city=2, look_back=look_back)
+    assert always.approaches > 0 and always.fired == always.approaches
+    # fires on the second frame of each look-back (two arrived frames in a row): look_back - 1 ahead
+    assert set(always.offsets) == {look_back - 1} and always.drive_on == look_back - 1
+    never = calibrate(_ConstantArrival(cfg, 0.1), enc, sim, walks_per_city=2, look_back=look_back)
+    assert never.fired == 0 and never.drive_on == steps_after_arrival(cfg.sampler.pred, sim)
+    assert never.to_json()["offset_counts"] == {} and always.to_json()["offset_counts"] == {look_back - 1: always.fired}
+
+
+def test_reach_counts_coming_by_the_landmark_even_without_stopping(enc):
+    from urbannav_jax.sim.scoring import breakdown, decisions_table
+
+    ep = E.draw_episode(TINY, "seen", "normal", 0, 0)
+    sim = SimConfig(pedestrian_collisions="none")
+    walker = OracleDriver(ep, sim, E.city(TINY, ep.split, ep.city_index))
+    walker.act = lambda xz, psi, clock, act=walker.act: (act(xz, psi, clock)[0], False)  # never stops
+    r = run_episode(ep, "walker", walker, enc, TINY, sim, 0)
+    assert r.outcome == "timeout" and r.reached and not r.success
+    reckless = run_episode(ep, "reckless", _Reckless(), enc, TINY, sim, 0)
+    assert not reckless.reached
+    table = decisions_table(breakdown([ep], [r, reckless]), "seen")
+    col = [c.key for c in table.columns].index(f"d{ep.bucket}_reach")
+    assert [row[col] for row in table.rows] == [100.0, 0.0]

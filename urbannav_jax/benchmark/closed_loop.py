@@ -2,7 +2,8 @@
 
 The episodes are ``sim.episodes.episode_set(synth, split, condition, K, seed=0)`` for every split
 and condition, the drivers and scores the sim's own (``sim.cli.evaluate`` / ``load_policy``,
-``sim.scoring``). The baselines drive like UrbanNav: ``RunPolicy`` calls ``policy.forward``, which
+``sim.scoring``), each policy stopping after the drive-on steps calibrated on its own training walks
+(``sim.arrival``). The baselines drive like UrbanNav: ``RunPolicy`` calls ``policy.forward``, which
 dispatches on ``model.policy`` (NoMaD samples its diffusion chain from ``model.sample_seed``).
 Each method's episode results are cached in ``OUT/closed_loop/<job id>.json`` (the oracle's in
 ``oracle.json``), keyed by what they depend on (the params' SHA-256, K, the sim and synth
@@ -38,7 +39,8 @@ def _key(plan: Plan, episodes: int, params_sha256: str | None) -> dict[str, Any]
 
 def _to_json(results) -> list[dict]:
     return [{"episode_id": r.episode_id, "method": r.method, "outcome": r.outcome, "path_m": r.path_m,
-             "shortest_m": r.shortest_m, "final_distance_m": r.final_distance_m, "steps": r.steps} for r in results]
+             "shortest_m": r.shortest_m, "final_distance_m": r.final_distance_m, "steps": r.steps,
+             "reached": r.reached} for r in results]
 
 
 def _from_json(rows: list[dict]):
@@ -71,7 +73,7 @@ def run(plan: Plan, jobs: list[Job], episodes: int) -> dict[str, Any]:
     """Drive (or read from the cache) every method; write the tables. Returns paths, tables, a note."""
     from urbannav_jax.sim import episodes as episodes_lib
     from urbannav_jax.sim.agents import SimConfig
-    from urbannav_jax.sim.cli import Method, evaluate, load_policy
+    from urbannav_jax.sim.cli import Method, drive_on_steps, evaluate, load_policy
     from urbannav_jax.sim.scoring import breakdown, conditions_table, decisions_table
     from urbannav_jax.synth.build import Encoders
     from urbannav_jax.tables import to_csv, to_markdown
@@ -98,7 +100,11 @@ def run(plan: Plan, jobs: list[Job], episodes: int) -> dict[str, Any]:
             cached.append(label)
             continue
         try:
-            method = Method(label, None) if job is None else Method(label, load_policy(plan.runs_dir / job.job_id)[0])
+            if job is None:
+                method = Method(label, None)
+            else:
+                policy = load_policy(plan.runs_dir / job.job_id)[0]
+                method = Method(label, policy, drive_on=drive_on_steps(policy, "auto", enc, sim)[0])
             res = evaluate([method], eps, enc, synth, sim, SEED)
         except Exception as e:  # one method that cannot drive must not cost the others' results
             skipped.append(f"{label} ({type(e).__name__}: {e})")

@@ -29,6 +29,8 @@ from urbannav_jax.runtime.navigator import Navigator, NavigatorConfig
 from urbannav_jax.sim.episodes import Episode
 from urbannav_jax.synth import picture
 
+PEDESTRIAN_RULES = ("at_fault", "any", "none")
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -49,10 +51,22 @@ class SimConfig:
     time_slack_s: float = 15.0
     night_feature_noise: float = 0.5  # observation noise std at night (the benchmark's is 0.1)
     oracle_stop_before_m: float = 3.0  # the oracle stops this far before the point abreast the goal
-    # After the Navigator's arrival rule fires, drive on for the rest of the label's horizon before
-    # stopping: an "arrived" training window ends 9 s (pred + 1 frames) before the goal frame.
+    # After the Navigator's arrival rule fires, drive on to the label's goal frame before stopping:
+    # an "arrived" training sample's current frame is pred + 1 frames before its goal frame, and the
+    # rule fires arrival_steps - 1 frames after the first arrived one (``PolicyDriver.horizon``).
     finish_horizon: bool = True
-    pedestrians_collide: bool = True  # False: pedestrians are drawn and seen but never end an episode
+    # Which pedestrian contacts end an episode. The city's pedestrians replay fixed paths and never
+    # make way, as real ones do for a robot, so by default only contacts the agent is at fault for
+    # count (it is moving and the pedestrian is in front of it, as "at-fault" collisions are scored
+    # against non-reactive agents in driving benchmarks): "at_fault", "any" or "none" (drawn and
+    # seen, never a collision).
+    pedestrian_collisions: str = "at_fault"
+    at_fault_speed: float = 0.1  # m/s: below this the agent is standing, and a contact is not its fault
+
+    def __post_init__(self):
+        if self.pedestrian_collisions not in PEDESTRIAN_RULES:
+            raise ValueError(f"pedestrian_collisions={self.pedestrian_collisions!r}: expected one of "
+                             f"{', '.join(PEDESTRIAN_RULES)}")
 
 
 # ----------------------------------------------------------------------------- the run's policy
@@ -110,16 +124,26 @@ def navigator_config(sim: SimConfig, context: int) -> NavigatorConfig:
                            poses="odometry")
 
 
+def steps_after_arrival(pred: int, sim: SimConfig) -> int:
+    """Steps driven on once the arrival rule fires: to the label's goal frame, pred + 1 frames after
+    the first arrived one, which the rule confirms arrival_steps - 1 frames later."""
+    return pred + 2 - sim.arrival_steps if sim.finish_horizon else 0
+
+
 class PolicyDriver:
     """One method's driver for one episode: a fresh Navigator, the instruction's text feature."""
 
-    def __init__(self, policy: RunPolicy, sim: SimConfig, text_feature: np.ndarray, image_size: int | None):
+    def __init__(self, policy: RunPolicy, sim: SimConfig, text_feature: np.ndarray, image_size: int | None,
+                 drive_on: int | None = None):
         # The Navigator itself never stops (arrival_steps out of reach); act() applies its rule.
         cfg = dataclasses.replace(navigator_config(sim, policy.cfg.sampler.context), arrival_steps=1 << 30)
         self.nav = Navigator(policy, cfg)
         self.arrival_steps = sim.arrival_steps
         # steps to drive on once the arrival rule fires (None: not fired yet)
-        self.horizon = policy.cfg.sampler.pred + 1 - sim.arrival_steps if sim.finish_horizon else 0
+        # steps to drive once the rule fires: calibrated on the run's training walks (sim.arrival), or
+        # the label's own count
+        self.horizon = steps_after_arrival(policy.cfg.sampler.pred, sim) if drive_on is None or not sim.finish_horizon \
+            else drive_on
         self.countdown: int | None = None
         self.text = text_feature
         self.nav.set_goal(text_feature)
@@ -155,78 +179,120 @@ def _arclength(route: np.ndarray) -> np.ndarray:
     return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))]
 
 
-def _point_at(route: np.ndarray, s_V: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Point at arc length ``s`` of the polyline and its unit right-hand normal."""
-    s = float(np.clip(s, 0.0, s_V[-1]))
-    k = int(np.clip(np.searchsorted(s_V, s, side="right") - 1, 0, len(route) - 2))
+def _points_at(route: np.ndarray, s_V: np.ndarray, s_K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 2) points at arc lengths ``s_K`` of the polyline and their unit right-hand normals."""
+    s_K = np.clip(s_K, 0.0, s_V[-1])
+    k = np.clip(np.searchsorted(s_V, s_K, side="right") - 1, 0, len(route) - 2)
     seg = route[k + 1] - route[k]
-    n = max(float(np.linalg.norm(seg)), 1e-9)
-    t = seg / n
-    return route[k] + t * (s - s_V[k]), np.array([t[1], -t[0]])
+    t = seg / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-9)
+    return route[k] + t * (s_K - s_V[k])[:, None], np.stack([t[:, 1], -t[:, 0]], axis=1)
+
+
+def _project(route: np.ndarray, s_V: np.ndarray, xz_K: np.ndarray, near_K: np.ndarray | None = None,
+             window: float = 6.0) -> np.ndarray:
+    """(K,) arc length of the route point nearest each of ``xz_K``. With ``near_K`` (the arc
+    lengths a moment ago) only segments within ``window`` metres of it count, so a route that comes
+    back close to itself (a corner, a crossing) cannot make the progress jump."""
+    a, b = route[:-1], route[1:]
+    ab = b - a
+    rel = xz_K[:, None] - a[None]  # (K, S, 2)
+    t = np.clip((rel * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0, 1)  # (K, S)
+    d = np.linalg.norm(a + t[..., None] * ab - xz_K[:, None], axis=-1)
+    s_KS = s_V[:-1] + t * np.linalg.norm(ab, axis=1)
+    if near_K is not None:
+        d = np.where(np.abs(s_KS - near_K[:, None]) <= window, d, np.inf)
+    k = np.argmin(d, axis=1)
+    return s_KS[np.arange(len(xz_K)), k]
+
+
+def _unicycle_K(xz: np.ndarray, psi: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float):
+    """``world.unicycle`` over K bodies at once (the exact arc; a line where w is ~0)."""
+    dpsi = -w * dt
+    small = np.abs(w) < 1e-9
+    w_safe = np.where(small, 1.0, w)
+    fwd = np.where(small, v * dt, v / w_safe * np.sin(w * dt))
+    right = np.where(small, 0.0, -v / w_safe * (1.0 - np.cos(w * dt)))
+    sn, cs = np.sin(psi), np.cos(psi)
+    return xz + np.stack([fwd * sn + right * cs, fwd * cs - right * sn], axis=1), psi + dpsi
 
 
 class OracleDriver:
-    """Follows the planned route by pure pursuit at the walkers' speed, steps aside (within the
-    sidewalk) or changes pace for pedestrians it would meet in the next seconds, and stops a little before the
-    point abreast the goal, where the landmark is in view ahead. It reads the true map state:
-    an upper bound on what the episodes allow, not a method."""
+    """Follows the planned route by pure pursuit at the walkers' speed and stops a little before
+    the point abreast the goal, where the landmark is in view ahead. A few times a second it picks
+    a lateral offset (within the sidewalk) and a pace, among waiting, slowing, walking and hurrying,
+    by simulating its own controller over the next seconds against the pedestrians' known paths.
+    It reads the true map state: an upper bound on what the episodes allow, not a method."""
 
     LOOKAHEAD_M = 2.0
+    PLAN_S = 3.0  # seconds simulated ahead for each candidate
+    ROOM_M = 1.0  # a candidate that keeps this far from every pedestrian is safe
+    OFFSETS = 9
+    PACES = (1.0, 0.5, 1.25, 0.0)  # times the walkers' speed; the first is the nominal pace
 
     def __init__(self, episode: Episode, sim: SimConfig, city):
         self.ep, self.sim, self.city = episode, sim, city
         self.s_V = _arclength(episode.route)
         self.max_offset = max(city.sidewalk / 2 - sim.body_radius_m - 0.15, 0.0)
         self.offset, self.speed, self._calls = 0.0, sim.step_length_m, 0
+        self.s = 0.0
 
     def progress(self, xz: np.ndarray) -> float:
-        """Arc length of the route point nearest ``xz``."""
-        r = self.ep.route
-        a, b = r[:-1], r[1:]
-        ab = b - a
-        t = np.clip(((xz - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-12), 0, 1)
-        d = np.linalg.norm(a + t[:, None] * ab - xz, axis=1)
-        k = int(np.argmin(d))
-        return float(self.s_V[k] + t[k] * np.linalg.norm(ab[k]))
+        """Arc length of the route point nearest ``xz`` (globally: for scoring and diagnostics)."""
+        return float(_project(self.ep.route, self.s_V, np.asarray(xz, dtype=np.float64)[None])[0])
 
-    def _choose_way(self, s: float, clock: float, v: float) -> tuple[float, float]:
-        """(lateral offset, speed) of the next seconds with the most room from the pedestrians."""
+    def _command(self, xz, psi, s, offset, v):
+        """Pure pursuit towards the route point LOOKAHEAD_M ahead, shifted by ``offset`` to the
+        right; all arrays over K candidates. (linear, angular) speeds."""
+        p, n = _points_at(self.ep.route, self.s_V, s + self.LOOKAHEAD_M)
+        target = p + offset[:, None] * n - xz
+        sn, cs = np.sin(psi), np.cos(psi)
+        fwd = target[:, 0] * sn + target[:, 1] * cs
+        right = target[:, 0] * cs - target[:, 1] * sn
+        bearing = np.arctan2(right, fwd)
+        dist = np.maximum(np.hypot(fwd, right), 1e-6)
+        w = np.clip(-2.0 * v * np.sin(bearing) / dist, -2 * self.sim.max_w, 2 * self.sim.max_w)
+        # Turn on the spot towards a target behind; a pace of 0 still turns (waiting, facing the way).
+        return np.where(np.abs(bearing) < np.pi / 2, v, 0.0), np.where(v > 0, w, 0.0)
+
+    def _choose_way(self, xz: np.ndarray, psi: float, clock: float, v: float) -> tuple[float, float]:
+        """(lateral offset, speed) whose simulated next PLAN_S seconds keep the most room from the
+        pedestrians: enough room (ROOM_M) at the nominal pace and the smallest change of offset wins."""
         peds = self.city.pedestrians
         if len(peds.speed) == 0:
             return 0.0, v
-        times = np.arange(0.0, 4.01, 0.25)
-        future = peds.positions(clock + times)  # (T, Q, 2)
-        best, best_key = (0.0, v), None
-        for speed in (v, 0.5 * v, 1.2 * v):
-            pts, normals = zip(*(_point_at(self.ep.route, self.s_V, s + speed * t) for t in times))
-            offsets = np.linspace(-self.max_offset, self.max_offset, 9)
-            cand = np.asarray(pts)[None] + offsets[:, None, None] * np.asarray(normals)[None]  # (O, T, 2)
-            clearance = np.linalg.norm(future[None] - cand[:, :, None], axis=-1).min(axis=(1, 2))  # (O,)
-            for o, room in zip(offsets, clearance):
-                # Enough room (1 m): the nominal speed and the smallest change of offset win; else the most room.
-                key = (0, speed != v, abs(o - self.offset)) if room >= 1.0 else (1, -room, 0.0)
-                if best_key is None or key < best_key:
-                    best, best_key = (float(o), float(speed)), key
-        return best
+        offsets = np.linspace(-self.max_offset, self.max_offset, self.OFFSETS)
+        o_K = np.tile(offsets, len(self.PACES))
+        v_K = np.repeat(np.asarray(self.PACES) * v, len(offsets))
+        dt = 1.0 / (self.sim.obs_hz * self.sim.substeps)
+        steps = int(round(self.PLAN_S / dt))
+        future = peds.positions(clock + dt * np.arange(1, steps + 1))  # (T, Q, 2)
+        x_K = np.repeat(np.asarray(xz, dtype=np.float64)[None], len(o_K), axis=0)
+        p_K = np.full(len(o_K), float(psi))
+        s_K = np.full(len(o_K), self.s)
+        room = np.full(len(o_K), np.inf)
+        for k in range(steps):
+            lin, ang = self._command(x_K, p_K, s_K, o_K, v_K)
+            x_K, p_K = _unicycle_K(x_K, p_K, lin, ang, dt)
+            s_K = _project(self.ep.route, self.s_V, x_K, s_K)
+            room = np.minimum(room, np.linalg.norm(future[k][None] - x_K[:, None], axis=-1).min(axis=1))
+        safe = room >= self.ROOM_M
+        key = np.where(safe, 0.0, 1.0) * 1e6 \
+            + np.where(safe, (v_K != v) * 1e3 + np.abs(o_K - self.offset), -room)
+        j = int(np.argmin(key))
+        return float(o_K[j]), float(v_K[j])
 
     def act(self, xz: np.ndarray, psi: float, clock: float) -> tuple[Command, bool]:
-        s = self.progress(xz)
-        if s >= self.s_V[-1] - self.sim.oracle_stop_before_m:
+        xz = np.asarray(xz, dtype=np.float64)
+        self.s = float(_project(self.ep.route, self.s_V, xz[None], np.array([self.s]))[0])
+        if self.s >= self.s_V[-1] - self.sim.oracle_stop_before_m:
             return Command(0.0, 0.0), True
         v = min(self.sim.step_length_m, self.sim.max_v)
         if self._calls % 3 == 0:  # re-plan the side step and pace about three times a second
-            self.offset, self.speed = self._choose_way(s, clock, v)
+            self.offset, self.speed = self._choose_way(xz, psi, clock, v)
         self._calls += 1
-        v = self.speed
-        p, n = _point_at(self.ep.route, self.s_V, s + self.LOOKAHEAD_M)
-        target = p + self.offset * n - xz
-        fwd = target[0] * np.sin(psi) + target[1] * np.cos(psi)
-        right = target[0] * np.cos(psi) - target[1] * np.sin(psi)
-        bearing = float(np.arctan2(right, fwd))
-        dist = max(float(np.hypot(fwd, right)), 1e-6)
-        w = -2.0 * v * np.sin(bearing) / dist  # pure pursuit curvature; right (bearing > 0) is w < 0
-        w = float(np.clip(w, -2 * self.sim.max_w, 2 * self.sim.max_w))
-        return Command(v if abs(bearing) < np.pi / 2 else 0.0, w), False
+        lin, ang = self._command(xz[None], np.array([psi]), np.array([self.s]), np.array([self.offset]),
+                                 np.array([self.speed]))
+        return Command(float(lin[0]), float(ang[0])), False
 
 
 def render_pixels(city, xz: np.ndarray, psi: float, clock: float, size: int) -> np.ndarray:

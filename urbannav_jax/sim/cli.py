@@ -23,7 +23,7 @@ import numpy as np
 from urbannav_jax import atomic
 from urbannav_jax.errors import UserError
 from urbannav_jax.sim import episodes as episodes_lib
-from urbannav_jax.sim.agents import OracleDriver, PolicyDriver, RunPolicy, SimConfig
+from urbannav_jax.sim.agents import PEDESTRIAN_RULES, OracleDriver, PolicyDriver, RunPolicy, SimConfig
 from urbannav_jax.sim.rollout import EpisodeResult, run_episode
 from urbannav_jax.sim.scoring import breakdown, conditions_table, decisions_table, to_json
 from urbannav_jax.synth import language
@@ -40,6 +40,20 @@ class Method:
     name: str
     policy: RunPolicy | None  # None: the oracle
     random_instruction: bool = False
+    drive_on: int | None = None  # steps driven once the arrival rule fires; None: the label's count
+
+
+def drive_on_steps(policy: RunPolicy, how: str, enc: Encoders, sim: SimConfig) -> tuple[int | None, dict]:
+    """``--drive-on``: "auto" calibrates on the run's training walks (``sim.arrival``), "label" is
+    the label's own count, an integer is taken as given. (steps or None, what to report)."""
+    if how == "label":
+        return None, {"drive_on": "label"}
+    if how == "auto":
+        from urbannav_jax.sim.arrival import calibrate
+
+        cal = calibrate(policy, enc, sim)
+        return cal.drive_on, cal.to_json()
+    return int(how), {"drive_on": int(how)}
 
 
 def load_policy(run_dir: Path) -> tuple[RunPolicy, object]:
@@ -69,7 +83,7 @@ def _driver(method: Method, ep, sim: SimConfig, enc: Encoders, synth_cfg, seed: 
         text = language.instruction(c, other, rng, noisy=False)
     feature = enc.text([text])[0]
     size = method.policy.cfg.data.frame_size if method.policy.reads_pixels else None
-    return PolicyDriver(method.policy, sim, feature, size)
+    return PolicyDriver(method.policy, sim, feature, size, method.drive_on)
 
 
 def evaluate(methods: list[Method], eps: list, enc: Encoders, synth_cfg, sim: SimConfig, seed: int,
@@ -89,11 +103,12 @@ def episodes_csv(eps: list, results: list[EpisodeResult]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["episode", "method", "split", "condition", "decisions", "outcome", "spl", "path_m",
-                "shortest_m", "final_distance_m", "steps", "instruction"])
+                "shortest_m", "final_distance_m", "reached", "steps", "instruction"])
     for r in results:
         e = by_id[r.episode_id]
         w.writerow([r.episode_id, r.method, e.split, e.condition, e.decisions, r.outcome, f"{r.spl:.4f}",
-                    f"{r.path_m:.2f}", f"{r.shortest_m:.2f}", f"{r.final_distance_m:.2f}", r.steps, e.instruction])
+                    f"{r.path_m:.2f}", f"{r.shortest_m:.2f}", f"{r.final_distance_m:.2f}", int(r.reached), r.steps,
+                    e.instruction])
     return buf.getvalue()
 
 
@@ -108,14 +123,18 @@ def _parser() -> argparse.ArgumentParser:
                    choices=episodes_lib.CONDITIONS)
     p.add_argument("--no-oracle", action="store_true")
     p.add_argument("--no-random-instruction", action="store_true")
-    p.add_argument("--no-pedestrian-collisions", action="store_true",
-                   help="pedestrians are seen but never end an episode (the walkers the policy learnt from "
-                        "never avoid them)")
+    p.add_argument("--pedestrian-collisions", choices=PEDESTRIAN_RULES, default=SimConfig.pedestrian_collisions,
+                   help="which pedestrian contacts end an episode: the ones the agent drives into (at_fault, "
+                        "the default: the city's pedestrians never make way), any, or none (pedestrians are "
+                        "seen but never collide)")
     p.add_argument("--arrival-threshold", type=float, default=SimConfig.arrival_threshold,
                    help="the Navigator's arrival probability above which a step counts as arrived "
                         f"(default {SimConfig.arrival_threshold})")
     p.add_argument("--arrival-steps", type=int, default=SimConfig.arrival_steps,
                    help=f"consecutive arrived steps before the agent stops (default {SimConfig.arrival_steps})")
+    p.add_argument("--drive-on", default="auto", metavar="auto|label|N",
+                   help="steps driven once the arrival rule fires: auto (default) calibrates each run on its "
+                        "own training walks, label takes the label's count (pred + 2 - arrival steps)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--video", type=int, default=4, help="episodes drawn into episodes.mp4 (0: none)")
     p.add_argument("--out", type=Path, default=None)
@@ -143,11 +162,24 @@ def main(argv: list[str] | None = None) -> int:
         raise ClosedLoopError(f"--arrival-threshold {args.arrival_threshold}: expected a probability in [0, 1)")
     if args.arrival_steps < 1:
         raise ClosedLoopError(f"--arrival-steps {args.arrival_steps}: expected an integer >= 1")
-    sim = SimConfig(pedestrians_collide=not args.no_pedestrian_collisions, arrival_threshold=args.arrival_threshold,
+    if args.drive_on not in ("auto", "label") and not (args.drive_on.isdigit() and int(args.drive_on) >= 0):
+        raise ClosedLoopError(f"--drive-on {args.drive_on}: expected auto, label or an integer >= 0")
+    sim = SimConfig(pedestrian_collisions=args.pedestrian_collisions, arrival_threshold=args.arrival_threshold,
                     arrival_steps=args.arrival_steps)
     out = args.out or args.run_dir / "closed_loop"
     t0 = time.perf_counter()
     enc = Encoders.of(cfg.synth)
+    calibration = {}
+    for m in methods:
+        if m.policy is not None:
+            key = id(m.policy)
+            if key not in calibration:
+                calibration[key] = drive_on_steps(m.policy, args.drive_on, enc, sim)
+            m.drive_on = calibration[key][0]
+    drive_on = {m.name: calibration[id(m.policy)][1] for m in methods if m.policy is not None}
+    for name, rep in drive_on.items():
+        print(f"  {name}: drive on {rep['drive_on']}" + (f" steps after the arrival rule fires (fired on "
+              f"{rep['fired']} of {rep['approaches']} training-walk approaches)" if "fired" in rep else ""), flush=True)
     eps = [e for split in args.split for cond in args.conditions
            for e in episodes_lib.episode_set(cfg.synth, split, cond, args.episodes, args.seed)]
     print(f"closed loop: {len(eps)} episodes x {len(methods)} methods", flush=True)
@@ -162,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     atomic.write_text(out / "episodes.csv", episodes_csv(eps, results))
     report = {"run_dir": str(args.run_dir), "compare": [str(p) for p in args.compare], "seed": args.seed,
               "episodes_per_condition": args.episodes, "splits": args.split, "conditions": args.conditions,
-              "sim": dataclasses.asdict(sim), "scores": to_json(bd),
+              "sim": dataclasses.asdict(sim), "drive_on": drive_on, "scores": to_json(bd),
               "wall_s": round(wall, 2), "wall_s_per_episode_run": round(wall / max(len(results), 1), 3)}
     atomic.write_text(out / "closed_loop.json", json.dumps(report, indent=2, sort_keys=True) + "\n")
     if args.video > 0:

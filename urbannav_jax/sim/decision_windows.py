@@ -8,7 +8,8 @@ tells the side: a text-blind policy is at chance there, a policy that reads it i
 
 For each run: windows (current frame i, 8 past, 8 future at 1 Hz, the goal the sampler would
 pair: the next goal event at least 11 s ahead), turn-side accuracy (sign of the lateral offset
-of the last waypoint), final-waypoint error in steps, with the goal visible or not at frame i.
+of the last waypoint), final-waypoint error in steps, the median share of the turn's sideways
+reach that the last waypoint predicts, with the goal visible or not at frame i.
 ``--split train`` scores the training walks: a policy that is as right there with shuffled
 instructions as with the true ones has memorised its walks' turns instead of reading the text.
 """
@@ -24,15 +25,9 @@ import numpy as np
 from urbannav_jax.data.sampling import FUTURE_TURN_DEG, PAST_STRAIGHT_DEG
 from urbannav_jax.runtime import bundle
 from urbannav_jax.sim.cli import ClosedLoopError, load_policy
+from urbannav_jax.sim.world import relative_to
 from urbannav_jax.synth.build import Encoders, split_trajectory
 from urbannav_jax.synth.render import landmark_visibility
-
-
-def _relative(p: np.ndarray, origin: np.ndarray, yaw: float, scale: float) -> np.ndarray:
-    """Map points -> [x right, z forward] of the camera at (origin, yaw), in step units."""
-    d = p - origin
-    s, c = np.sin(yaw), np.cos(yaw)
-    return np.stack([d[..., 0] * c - d[..., 1] * s, d[..., 0] * s + d[..., 1] * c], -1) / scale
 
 
 def _windows(tr, enc, context: int, pred: int):
@@ -49,8 +44,8 @@ def _windows(tr, enc, context: int, pred: int):
         lm = tr.target_landmarks[nxt[0]]
         vis = float(landmark_visibility(tr.city, xz[i:i + 1], yaw[i:i + 1], np.array([lm]))[0, 0]) > 0.5
         rows.append((tr.visual[i - context + 1: i + 1], enc.text([tr.targets[nxt[0]].instruction])[0],
-                     _relative(xz[i - context + 1: i + 1], xz[i], yaw[i], scale),
-                     _relative(xz[i + 1: i + 1 + pred], xz[i], yaw[i], scale), vis))
+                     relative_to(xz[i - context + 1: i + 1], xz[i], yaw[i], scale),
+                     relative_to(xz[i + 1: i + 1 + pred], xz[i], yaw[i], scale), vis))
     return rows
 
 
@@ -90,6 +85,9 @@ def main(argv: list[str] | None = None) -> int:
             fde = np.linalg.norm(wp[:, -1] - fut[:, -1], axis=1)
             report[f"{pol.cfg.train.name or d.name}{label}"] = {
                 "turn_side_accuracy": float(side_ok.mean()), "final_error_steps": float(fde.mean()),
+                # how much of the turn's sideways reach the last waypoint predicts (1: all of it; a
+                # blend of the walkers' choices at the corner gives less, and drives straight on)
+                "turn_reach_median": float(np.median(wp[:, -1, 0] / fut[:, -1, 0])),
                 "turn_side_accuracy_goal_visible": float(side_ok[vis].mean()) if vis.any() else None,
                 "turn_side_accuracy_goal_hidden": float(side_ok[~vis].mean()) if (~vis).any() else None}
     text_out = json.dumps(report, indent=2)

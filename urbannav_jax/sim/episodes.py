@@ -112,6 +112,8 @@ def _routes(c: City, a: int, b: int, start: np.ndarray, frac: float) -> list[tup
     for g in np.flatnonzero(np.isfinite(cost) & (rough <= ROUTE_M[1] + 20.0) & (rough >= ROUTE_M[0] - 20.0)):
         en = int(entry[g])
         nodes = [b] if en == b else [b] + c.route(int(first[en]), en)
+        if len(set(nodes)) < len(nodes):  # comes back through a corner: a U-turn, not a walk
+            continue
         route = np.concatenate([start[None], c.nodes[nodes], abreast_point(c, g)[None]])
         n = polyline_length(route)
         if ROUTE_M[0] <= n <= ROUTE_M[1]:

@@ -33,6 +33,9 @@ class EpisodeResult:
     final_distance_m: float  # agent to landmark at the end
     steps: int  # 1 Hz observations made
     path: np.ndarray  # (K, 2) the agent's positions at every substep
+    # came within the success radius of the landmark at some point, stopped there or not: whether
+    # the route was found, apart from where the agent stopped
+    reached: bool = False
 
     @property
     def success(self) -> bool:
@@ -85,6 +88,20 @@ def _warm_up(driver: PolicyDriver, c, ep: Episode, enc: Encoders, rng, noise: fl
     driver.warm_up(feats, odo, px)
 
 
+def _pedestrian_collision(c, xz: np.ndarray, psi: float, command: Command, clock: float, sim: SimConfig) -> bool:
+    """Whether a pedestrian contact at this substep ends the episode (``SimConfig.pedestrian_collisions``)."""
+    if sim.pedestrian_collisions == "none":
+        return False
+    k = world.hit_pedestrian(c, xz, clock, 2 * sim.body_radius_m)
+    if k < 0:
+        return False
+    if sim.pedestrian_collisions == "any":
+        return True
+    ped = c.pedestrians.positions(np.array([clock]))[0, k]
+    ahead = (ped - xz) @ np.array([math.sin(psi), math.cos(psi)])
+    return abs(float(command.linear)) >= sim.at_fault_speed and ahead > 0.0
+
+
 def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, enc: Encoders, synth_cfg,
                 sim: SimConfig, seed: int) -> EpisodeResult:
     """Drive ``driver`` through ``ep``; observation noise from ``(seed, episode id)``, so every
@@ -124,7 +141,7 @@ def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, e
             path.append(xz.copy())
             if world.hits_building(c, xz, sim.body_radius_m):
                 hit = "building"
-            elif sim.pedestrians_collide and world.hit_pedestrian(c, xz, ep.clock + t, 2 * sim.body_radius_m) >= 0:
+            elif _pedestrian_collision(c, xz, psi, command, ep.clock + t, sim):
                 hit = "pedestrian"
             if hit:
                 break
@@ -134,5 +151,7 @@ def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, e
         if stopped:  # the oracle's stop
             outcome = "success" if at_goal(c, ep, xz, psi, sim) else "wrong_stop"
             break
+    path = np.asarray(path)
+    reached = bool(np.linalg.norm(path - ep.goal_xz, axis=1).min() <= sim.success_radius_m)
     return EpisodeResult(ep.episode_id, method, outcome, length, ep.shortest_m,
-                         float(np.linalg.norm(xz - ep.goal_xz)), steps, np.asarray(path))
+                         float(np.linalg.norm(xz - ep.goal_xz)), steps, path, reached or outcome == "success")

@@ -20,16 +20,18 @@ class Score:
     success: float  # rate in [0, 1]
     spl: float
     collision: float
+    reached: float  # came within the success radius of the landmark, stopped there or not
 
     def to_json(self) -> dict:
-        return {"episodes": self.episodes, "success": self.success, "spl": self.spl, "collision": self.collision}
+        return {"episodes": self.episodes, "success": self.success, "spl": self.spl, "collision": self.collision,
+                "reached": self.reached}
 
 
 def score(results: Sequence[EpisodeResult]) -> Score:
     if not results:
-        return Score(0, float("nan"), float("nan"), float("nan"))
-    return Score(len(results), float(np.mean([r.success for r in results])),
-                 float(np.mean([r.spl for r in results])), float(np.mean([r.collision for r in results])))
+        return Score(0, float("nan"), float("nan"), float("nan"), float("nan"))
+    return Score(len(results), *(float(np.mean([getattr(r, k) for r in results]))
+                                 for k in ("success", "spl", "collision", "reached")))
 
 
 def breakdown(episodes: Sequence[Episode], results: Sequence[EpisodeResult]) -> dict:
@@ -76,20 +78,22 @@ def conditions_table(bd: dict, split: str) -> Table:
 
 
 def decisions_table(bd: dict, split: str) -> Table:
-    """Rows: methods; column groups: decision buckets over all conditions, SR / SPL / n."""
+    """Rows: methods; column groups: decision buckets over all conditions, SR / SPL / Reach / n."""
     cols = [Column("method", "method")]
     for b in (*BUCKETS, "all"):
         cols += [Column(f"d{b}_sr", "SR", f"{b} decisions"), Column(f"d{b}_spl", "SPL", f"{b} decisions"),
-                 Column(f"d{b}_n", "n", f"{b} decisions")]
+                 Column(f"d{b}_reach", "Reach", f"{b} decisions"), Column(f"d{b}_n", "n", f"{b} decisions")]
     rows = []
     for m in bd:
         cells: list = [m]
         for b in (*BUCKETS, "all"):
             s = bd[m].get(split, {}).get("all", {}).get(b)
-            cells += [float("nan")] * 3 if s is None else [_pct(s.success), _pct(s.spl), float(s.episodes)]
+            cells += [float("nan")] * 4 if s is None else [_pct(s.success), _pct(s.spl), _pct(s.reached),
+                                                           float(s.episodes)]
         rows.append(tuple(cells))
     return Table(tuple(cols), tuple(rows), caption=f"Closed loop, {split} cities, all conditions, by the "
-                 "number of intersection decisions on the route: SR and SPL in percent, n episodes")
+                 "number of intersection decisions on the route: SR, SPL and Reach (came within the success "
+                 "radius of the landmark, stopped there or not) in percent, n episodes")
 
 
 def to_json(bd: dict) -> dict:

@@ -35,6 +35,14 @@ def from_pose2d(p: Pose2D) -> tuple[np.ndarray, float]:
     return np.array([-p.y, p.x], dtype=np.float64), -float(p.yaw)
 
 
+def relative_to(p: np.ndarray, origin: np.ndarray, yaw: float, scale: float) -> np.ndarray:
+    """Map points -> [x right, z forward] of the camera at (origin, yaw), in units of ``scale``
+    metres (the policy's step units with the walk's mean 1 Hz step)."""
+    d = p - origin
+    s, c = np.sin(yaw), np.cos(yaw)
+    return np.stack([d[..., 0] * c - d[..., 1] * s, d[..., 0] * s + d[..., 1] * c], -1) / scale
+
+
 def unicycle(xz: np.ndarray, psi: float, command: Command, dt: float) -> tuple[np.ndarray, float]:
     """The pose after driving ``command`` (linear m/s, angular rad/s CCW = left) for ``dt`` seconds:
     the exact circular arc (a straight line when the angular rate is ~0)."""
