@@ -125,6 +125,12 @@ class ModelConfig:
     # fusion=film it reads the FiLM-modulated current frame alone, so only the text can tell it which
     # landmark is meant (docs/REFERENCE.md, "Reading the instruction at decisions"); not the authors'
     goal_head: bool = False
+    # > 1: the waypoint head predicts this many alternative paths and a score for each, trained
+    # winner-takes-all (the path nearest the truth is regressed, the scores learn which it was),
+    # and the best-scored path is the prediction. At a corner the walkers go several ways: one
+    # regressed path averages them and drives straight on (docs/REFERENCE.md, "Reading the
+    # instruction at decisions"); not the authors'
+    waypoint_modes: int = 1
     pose_token: bool = False  # film/cross_attention: append the past-pose token (mlp always has it)
     num_freqs: int = 6  # polar/Fourier embedding of the past poses
     fusion_norm: Literal["batch", "layer"] = "batch"  # authors: BatchNorm in the fusion MLP
@@ -176,6 +182,7 @@ class LossConfig:
     w_heading: float = 1.0  # orientation head vs GT motion headings; 0 = the authors' loss exactly
     w_diffusion: float = 1.0  # model.policy=nomad_clip: noise-prediction MSE (NoMaD: 1 - alpha, alpha 1e-4)
     w_goal: float = 1.0  # model.goal_head: 1 - cos(predicted, true goal direction), goals in view only
+    w_mode: float = 1.0  # model.waypoint_modes > 1: cross-entropy of the path scores against the nearest path
     reg_form: Literal["l1", "l2"] = "l1"  # code: L1; paper text: L2
     hall_form: Literal["mse", "l1"] = "mse"  # code: MSE; paper text: L1
 
@@ -616,6 +623,8 @@ VALUE_RULES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "loss.w_heading": _NON_NEGATIVE,
     "loss.w_diffusion": _NON_NEGATIVE,
     "loss.w_goal": _NON_NEGATIVE,
+    "loss.w_mode": _NON_NEGATIVE,
+    "model.waypoint_modes": _POSITIVE,
     "optim.lr": _POSITIVE,
     "optim.weight_decay": _NON_NEGATIVE,
     "optim.warmup_steps": _NON_NEGATIVE,
@@ -737,6 +746,9 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
     if m.attn_dim % m.num_heads:
         fail("model.attn_dim" if "model.attn_dim" in sources else "model.num_heads",
              f"model.attn_dim={m.attn_dim} is not divisible by model.num_heads={m.num_heads}")
+    if m.waypoint_modes > 1 and m.policy != "urbannav":
+        fail("model.waypoint_modes", f"model.waypoint_modes={m.waypoint_modes}: several paths are an option of "
+             f"the UrbanNav policy, not of model.policy={m.policy!r}; expected 1")
     if m.policy != "urbannav":
         if baseline_width(m) % m.baseline_heads:
             fail("model.baseline_dim" if "model.baseline_dim" in sources else "model.baseline_heads",

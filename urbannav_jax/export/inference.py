@@ -47,7 +47,7 @@ def infer_dims(params: dict[str, Any], cfg: Config) -> PolicyDims:
             d_v = params["obsgoal_compress"]["kernel"].shape[1]
         else:
             d_v = params["vision_compress"]["kernel"].shape[0]
-        pred = params["waypoint_head"]["kernel"].shape[1] // 2
+        pred = params["waypoint_head"]["kernel"].shape[1] // (2 * cfg.model.waypoint_modes)
     except KeyError as e:
         raise bundle.BundleError(f"params: no {e} entry for model.fusion={fusion!r}; do the run's params "
                                  "and config.yaml belong together?") from None

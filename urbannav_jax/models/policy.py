@@ -69,6 +69,8 @@ class Outputs(NamedTuple):
     noise_target  (B, P, 2)    and the noise it was made with (losses.py adds their MSE); else None
     goal          (B, 2)       model.goal_head: the direction of the instruction's goal in the
                                current frame [x, z] (unnormalised; losses.py scores its cosine); else None
+    modes         (B, K, P, 2) model.waypoint_modes = K > 1: every predicted path (``waypoints`` is
+    mode_logits   (B, K)       the best-scored one) and the scores; else None
     """
 
     waypoints: jax.Array
@@ -79,6 +81,8 @@ class Outputs(NamedTuple):
     noise_pred: jax.Array | None = None
     noise_target: jax.Array | None = None
     goal: jax.Array | None = None
+    modes: jax.Array | None = None
+    mode_logits: jax.Array | None = None
 
 
 def _compute_dtype(cfg: ModelConfig) -> Any:
@@ -140,14 +144,17 @@ class UrbanNavPolicy(nn.Module):
         if not cfg.decoder_dims:
             raise ValueError("model.decoder_dims: expected at least one width, got ()")
         z = layers.MLPDecoder(tuple(cfg.decoder_dims), dtype, name="decoder")(out_BxLxA.reshape(b, length * a))
-        outs = (*self._heads(z), self._hallucinate(out_BxLxA, feature_start))
-        if cfg.goal_head:  # a fifth output only then: the four-output contract stays as it was
+        waypoints, orientation, arrival, extras = self._heads(z)
+        outs = (waypoints, orientation, arrival, self._hallucinate(out_BxLxA, feature_start))
+        if cfg.goal_head:
             # film: the head reads the FiLM-modulated current frame alone, before the past poses and
             # the earlier frames join; from there the goal's side is found only by matching the
             # text to what the frame shows (from the decoder output it is read off the path ahead)
             head_in = z if goal_input is None else goal_input
-            outs += (layers.Linear(2, dtype=dtype, name="goal_head")(head_in).astype(jnp.float32),)
-        return outs
+            extras["goal"] = layers.Linear(2, dtype=dtype, name="goal_head")(head_in).astype(jnp.float32)
+        # a fifth output, {name: array} of the optional heads, only when one is on: the four-output
+        # contract stays as it was
+        return outs + (extras,) if extras else outs
 
     def _check_dims(self, obs: jax.Array, text: jax.Array, past: jax.Array) -> None:
         expected = {"obs": (self.context, self.d_v), "text": (self.d_t,), "past": (self.context, 2)}
@@ -156,18 +163,25 @@ class UrbanNavPolicy(nn.Module):
                 dims = ", ".join(map(str, expected[name]))
                 raise ValueError(f"Batch.{name}: the policy was built for (B, {dims}), got shape {tuple(arr.shape)}")
 
-    def _heads(self, z_BxZ: jax.Array) -> tuple[jax.Array, jax.Array | None, jax.Array]:
-        """Linear heads on the decoder output: waypoints, unit headings (or None), arrival logit."""
-        b, dtype = z_BxZ.shape[0], self._dtype()
-        waypoints = layers.Linear(self.pred * 2, dtype=dtype, name="waypoint_head")(z_BxZ)
+    def _heads(self, z_BxZ: jax.Array) -> tuple[jax.Array, jax.Array | None, jax.Array, dict]:
+        """Linear heads on the decoder output: waypoints, unit headings (or None), arrival logit,
+        and with ``waypoint_modes`` > 1 {"modes", "mode_logits"}."""
+        b, dtype, k = z_BxZ.shape[0], self._dtype(), self.cfg.waypoint_modes
+        waypoints = layers.Linear(k * self.pred * 2, dtype=dtype, name="waypoint_head")(z_BxZ)
+        waypoints = waypoints.astype(jnp.float32).reshape(b, k, self.pred, 2)
+        extras = {}
+        if k > 1:
+            logits = layers.Linear(k, dtype=dtype, name="mode_head")(z_BxZ).astype(jnp.float32)
+            extras = {"modes": waypoints, "mode_logits": logits}
+            best = jnp.argmax(logits, axis=-1)
+            waypoints = jnp.take_along_axis(waypoints, best[:, None, None, None], axis=1)
         arrival = layers.Linear(1, dtype=dtype, name="arrival_head")(z_BxZ)
         orientation = None
         if self.cfg.orientation_head:
             v = layers.Linear(self.pred * 2, dtype=dtype, name="orientation_head")(z_BxZ)
             v = v.astype(jnp.float32).reshape(b, self.pred, 2)
             orientation = v * jax.lax.rsqrt(jnp.sum(v * v, axis=-1, keepdims=True) + ORIENTATION_EPS ** 2)
-        return (waypoints.astype(jnp.float32).reshape(b, self.pred, 2), orientation,
-                arrival.astype(jnp.float32)[:, 0])
+        return waypoints[:, 0], orientation, arrival.astype(jnp.float32)[:, 0], extras
 
     def _hallucinate(self, out_BxLxA: jax.Array, start: int) -> jax.Array | None:
         """Output tokens start..start+P-1 as the next P frames' features (B, P, D_v), or None."""
@@ -324,7 +338,7 @@ def forward(variables: dict[str, Any], obs_BxCxDv: jax.Array, text_BxDt: jax.Arr
     if not reads_pixels(cfg):
         image = None
     params = variables["params"]
-    pred = params["waypoint_head"]["kernel"].shape[-1] // 2
+    pred = params["waypoint_head"]["kernel"].shape[-1] // (2 * cfg.waypoint_modes)
     module = make_module(cfg, d_v=obs_BxCxDv.shape[-1], d_t=text_BxDt.shape[-1], context=obs_BxCxDv.shape[1],
                          pred=pred)
     batch_stats = variables.get("batch_stats", {})
@@ -348,7 +362,9 @@ def forward(variables: dict[str, Any], obs_BxCxDv: jax.Array, text_BxDt: jax.Arr
     except (flax.errors.ScopeParamShapeError, flax.errors.ScopeParamNotFoundError) as e:
         raise ValueError(f"these variables do not fit the batch or model config (obs {tuple(obs_BxCxDv.shape)}, "
                          f"text {tuple(text_BxDt.shape)}, fusion={cfg.fusion!r}): {e}") from None
-    return Outputs(*outs[:4], batch_stats=batch_stats, goal=outs[4] if len(outs) > 4 else None)
+    extras = outs[4] if len(outs) > 4 else {}
+    return Outputs(*outs[:4], batch_stats=batch_stats, goal=extras.get("goal"), modes=extras.get("modes"),
+                   mode_logits=extras.get("mode_logits"))
 
 
 def count_params(params: Any) -> int:

@@ -19,6 +19,9 @@ Terms (names are the keys of the returned dict):
   goal     1 - cos(predicted goal direction, ``Batch.goal``), averaged over the samples whose goal
            is in the current view (``goal_in_view``), only with ``model.goal_head`` (weight
            ``w_goal``); this project's addition
+  mode     with ``model.waypoint_modes`` > 1 (several predicted paths): reg and ori score the
+           path nearest the truth (by the reg error; winner-takes-all), and this cross-entropy
+           trains the path scores to pick it (weight ``w_mode``); this project's addition
   total    the weighted sum
 """
 
@@ -80,9 +83,20 @@ def loss_terms(outputs: Any, batch: Any, cfg: LossConfig) -> dict[str, jax.Array
     if pred.shape != gt.shape:
         raise ValueError(f"Batch.waypoints: expected shape {pred.shape} (the predictions), got {gt.shape}")
 
+    def reg_error(d: jax.Array) -> jax.Array:
+        return jnp.abs(d) if cfg.reg_form == "l1" else d * d
+
+    modes = getattr(outputs, "modes", None)
+    mode_term = {}
+    if modes is not None:  # winner-takes-all: score the path nearest the truth, teach the scores which
+        errors_BxK = jnp.mean(reg_error(modes - gt[:, None]), axis=(-2, -1))
+        nearest = jnp.argmin(errors_BxK, axis=-1)
+        pred = jnp.take_along_axis(modes, nearest[:, None, None, None], axis=1)[:, 0]
+        mode_term["mode"] = _weighted_mean(optax.softmax_cross_entropy_with_integer_labels(
+            outputs.mode_logits.astype(jnp.float32), nearest), weight)
     diff = pred - gt
     terms = {
-        "reg": _weighted_mean(_per_sample(jnp.abs(diff) if cfg.reg_form == "l1" else diff * diff), weight),
+        "reg": _weighted_mean(_per_sample(reg_error(diff)), weight),
         "ori": _weighted_mean(1.0 - _mean_cos(pred, gt), weight),
         "arr": _weighted_mean(optax.sigmoid_binary_cross_entropy(
             outputs.arrival_logit.astype(jnp.float32), jnp.asarray(batch.arrived, jnp.float32)), weight),
@@ -98,6 +112,7 @@ def loss_terms(outputs: Any, batch: Any, cfg: LossConfig) -> dict[str, jax.Array
         goal = jnp.asarray(batch.goal, jnp.float32)
         cos = jnp.sum(outputs.goal * goal, -1) / (_norm(outputs.goal) * _norm(goal) + COS_EPS)
         terms["goal"] = _weighted_mean(1.0 - cos, weight * goal_in_view(goal))
+    terms.update(mode_term)
     if getattr(outputs, "noise_pred", None) is not None:  # nomad_clip in train mode (models/nomad.py)
         ndiff = outputs.noise_pred.astype(jnp.float32) - outputs.noise_target.astype(jnp.float32)
         terms["diffusion"] = _weighted_mean(_per_sample(ndiff * ndiff), weight)
@@ -114,7 +129,7 @@ def goal_in_view(goal_Bx2: jax.Array) -> jax.Array:
 
 def loss_weights(cfg: LossConfig) -> dict[str, float]:
     return {"reg": cfg.w_reg, "ori": cfg.w_ori, "arr": cfg.w_arr, "hall": cfg.w_hall, "heading": cfg.w_heading,
-            "diffusion": cfg.w_diffusion, "goal": cfg.w_goal}
+            "diffusion": cfg.w_diffusion, "goal": cfg.w_goal, "mode": cfg.w_mode}
 
 
 def compute_losses(outputs: Any, batch: Any, cfg: LossConfig,
