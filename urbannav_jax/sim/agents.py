@@ -260,12 +260,19 @@ class OracleDriver:
         peds = self.city.pedestrians
         if len(peds.speed) == 0:
             return 0.0, v
+        # Only pedestrians that can come within ROOM_M of a candidate in PLAN_S count; with none,
+        # every candidate is safe and the current offset at the nominal pace wins.
+        reach = self.PLAN_S * (max(self.PACES) * v + float(np.abs(peds.speed).max())) + self.ROOM_M
+        now = peds.positions(np.array([clock]))[0]
+        near = np.linalg.norm(now - np.asarray(xz)[None], axis=1) <= reach
+        if not near.any():
+            return self.offset, v
         offsets = np.linspace(-self.max_offset, self.max_offset, self.OFFSETS)
         o_K = np.tile(offsets, len(self.PACES))
         v_K = np.repeat(np.asarray(self.PACES) * v, len(offsets))
         dt = 1.0 / (self.sim.obs_hz * self.sim.substeps)
         steps = int(round(self.PLAN_S / dt))
-        future = peds.positions(clock + dt * np.arange(1, steps + 1))  # (T, Q, 2)
+        future = peds.positions(clock + dt * np.arange(1, steps + 1))[:, near]  # (T, Q, 2)
         x_K = np.repeat(np.asarray(xz, dtype=np.float64)[None], len(o_K), axis=0)
         p_K = np.full(len(o_K), float(psi))
         s_K = np.full(len(o_K), self.s)
