@@ -315,11 +315,14 @@ def test_drive_on_is_calibrated_on_the_training_walks(tiny_run, enc):
 
     cfg = RunDir(tiny_run).config
     sim, look_back = SimConfig(), 12  # the tiny walks last 30 s
-    always = calibrate(_ConstantArrival(cfg, 0.9), enc, sim, walks_per_city=2, look_back=look_back)
+    always = calibrate(_ConstantArrival(cfg, 0.9), enc, sim, walks_per_city=2, look_back=look_back, min_firings=1)
     assert always.approaches > 0 and always.fired == always.approaches
     # fires on the second frame of each look-back (two arrived frames in a row): look_back - 1 ahead
     assert set(always.offsets) == {look_back - 1} and always.drive_on == look_back - 1
     never = calibrate(_ConstantArrival(cfg, 0.1), enc, sim, walks_per_city=2, look_back=look_back)
+    rare = calibrate(_ConstantArrival(cfg, 0.9), enc, sim, walks_per_city=2, look_back=look_back,
+                     min_firings=always.fired + 1)  # too few firings for a median: the label's count
+    assert rare.fired == always.fired and rare.drive_on == steps_after_arrival(cfg.sampler.pred, sim)
     assert never.fired == 0 and never.drive_on == steps_after_arrival(cfg.sampler.pred, sim)
     assert never.to_json()["offset_counts"] == {} and always.to_json()["offset_counts"] == {look_back - 1: always.fired}
 

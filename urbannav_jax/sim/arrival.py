@@ -7,8 +7,8 @@ frames early: driving pred + 1 frames past the first arrived one stops short. He
 (``arrival_steps`` consecutive frames above ``arrival_threshold``) is run open loop on the
 training walks' approaches to each goal it could label arrived (within ``sampler.arrived_threshold``
 metres at the goal frame), and the steps to drive on are the median number of frames from its
-firing to the goal frame. Only training walks are read: the closed loop's cities and episodes play
-no part.
+firing to the goal frame (the label's count when it fires too rarely for a median). Only
+training walks are read: the closed loop's cities and episodes play no part.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from urbannav_jax.sim.world import relative_to
 from urbannav_jax.synth.build import Encoders, split_trajectory
 
 LOOK_BACK = 30  # frames before each goal frame where the rule may fire
+MIN_FIRINGS = 20  # fewer firings than this: their median is noise, the label's count is kept
 
 
 @dataclass(frozen=True)
@@ -50,10 +51,10 @@ def _approaches(tr, context: int, radius: float, look_back: int):
 
 
 def calibrate(policy, enc: Encoders, sim: SimConfig, walks_per_city: int = 4,
-              look_back: int = LOOK_BACK) -> Calibration:
+              look_back: int = LOOK_BACK, min_firings: int = MIN_FIRINGS) -> Calibration:
     """The drive-on steps of ``policy`` (a ``RunPolicy``) from the first ``walks_per_city`` training
-    walks of each training city; the label's own count when the rule never fires there (a
-    text-blind policy cannot tell which landmark is meant, and rarely does)."""
+    walks of each training city; the label's own count when the rule fires there fewer than
+    MIN_FIRINGS times (a text-blind policy cannot tell which landmark is meant, and rarely does)."""
     cfg = policy.cfg
     c, pred = cfg.sampler.context, cfg.sampler.pred
     offsets, approaches = [], 0
@@ -75,5 +76,6 @@ def calibrate(policy, enc: Encoders, sim: SimConfig, walks_per_city: int = 4,
                 hits = np.flatnonzero(streak >= sim.arrival_steps)
                 if len(hits):
                     offsets.append(int(t_g - frames[hits[0]]))
-    drive_on = int(round(float(np.median(offsets)))) if offsets else steps_after_arrival(pred, sim)
+    drive_on = int(round(float(np.median(offsets)))) if len(offsets) >= min_firings \
+        else steps_after_arrival(pred, sim)
     return Calibration(drive_on, approaches, len(offsets), tuple(offsets))
