@@ -309,6 +309,13 @@ class _ConstantArrival:
         return {bundle.ARRIVAL_PROB: np.full(n, self.prob, np.float32)}
 
 
+class _PixelPolicy(_ConstantArrival):
+    reads_pixels = True
+
+    def __call__(self, **inputs):
+        raise AssertionError("a policy that reads pixels is not run on the training walks")
+
+
 def test_drive_on_is_calibrated_on_the_training_walks(tiny_run, enc):
     from urbannav_jax.sim.arrival import calibrate
     from urbannav_jax.training.run_files import RunDir
@@ -323,6 +330,8 @@ def test_drive_on_is_calibrated_on_the_training_walks(tiny_run, enc):
     rare = calibrate(_ConstantArrival(cfg, 0.9), enc, sim, walks_per_city=2, look_back=look_back,
                      min_firings=always.fired + 1)  # too few firings for a median: the label's count
     assert rare.fired == always.fired and rare.drive_on == steps_after_arrival(cfg.sampler.pred, sim)
+    pixels = calibrate(_PixelPolicy(cfg, 0.9), enc, sim, walks_per_city=2, look_back=look_back, min_firings=1)
+    assert pixels.approaches == 0 and pixels.drive_on == steps_after_arrival(cfg.sampler.pred, sim)
     assert never.fired == 0 and never.drive_on == steps_after_arrival(cfg.sampler.pred, sim)
     assert never.to_json()["offset_counts"] == {} and always.to_json()["offset_counts"] == {look_back - 1: always.fired}
 

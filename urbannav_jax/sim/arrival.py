@@ -54,9 +54,13 @@ def calibrate(policy, enc: Encoders, sim: SimConfig, walks_per_city: int = 4,
               look_back: int = LOOK_BACK, min_firings: int = MIN_FIRINGS) -> Calibration:
     """The drive-on steps of ``policy`` (a ``RunPolicy``) from the first ``walks_per_city`` training
     walks of each training city; the label's own count when the rule fires there fewer than
-    MIN_FIRINGS times (a text-blind policy cannot tell which landmark is meant, and rarely does)."""
+    MIN_FIRINGS times (a text-blind policy cannot tell which landmark is meant, and rarely does),
+    and for a policy that reads pixels (``fusion=film_image``)."""
     cfg = policy.cfg
     c, pred = cfg.sampler.context, cfg.sampler.pred
+    if getattr(policy, "reads_pixels", False):
+        # drawing every look-back frame's pixels would cost minutes: such a policy keeps the label's count
+        return Calibration(steps_after_arrival(pred, sim), 0, 0, ())
     offsets, approaches = [], 0
     for city in range(cfg.synth.train_cities):
         for w in range(min(walks_per_city, cfg.synth.walks_per_city)):
