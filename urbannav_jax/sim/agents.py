@@ -26,6 +26,7 @@ from urbannav_jax.runtime import bundle
 from urbannav_jax.runtime.bundle import PolicySpec, TensorSpec
 from urbannav_jax.runtime.controller import Command
 from urbannav_jax.runtime.navigator import Navigator, NavigatorConfig
+from urbannav_jax.sim import world
 from urbannav_jax.sim.episodes import Episode
 from urbannav_jax.synth import picture
 
@@ -139,12 +140,11 @@ class PolicyDriver:
         cfg = dataclasses.replace(navigator_config(sim, policy.cfg.sampler.context), arrival_steps=1 << 30)
         self.nav = Navigator(policy, cfg)
         self.arrival_steps = sim.arrival_steps
-        # steps to drive on once the arrival rule fires (None: not fired yet)
         # steps to drive once the rule fires: calibrated on the run's training walks (sim.arrival), or
         # the label's own count
-        self.horizon = steps_after_arrival(policy.cfg.sampler.pred, sim) if drive_on is None or not sim.finish_horizon \
-            else drive_on
-        self.countdown: int | None = None
+        self.horizon = drive_on if drive_on is not None and sim.finish_horizon \
+            else steps_after_arrival(policy.cfg.sampler.pred, sim)
+        self.countdown: int | None = None  # steps left to drive once the rule has fired (None: not yet)
         self.text = text_feature
         self.nav.set_goal(text_feature)
         self.image_size = image_size
@@ -203,17 +203,6 @@ def _project(route: np.ndarray, s_V: np.ndarray, xz_K: np.ndarray, near_K: np.nd
         d = np.where(np.abs(s_KS - near_K[:, None]) <= window, d, np.inf)
     k = np.argmin(d, axis=1)
     return s_KS[np.arange(len(xz_K)), k]
-
-
-def _unicycle_K(xz: np.ndarray, psi: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float):
-    """``world.unicycle`` over K bodies at once (the exact arc; a line where w is ~0)."""
-    dpsi = -w * dt
-    small = np.abs(w) < 1e-9
-    w_safe = np.where(small, 1.0, w)
-    fwd = np.where(small, v * dt, v / w_safe * np.sin(w * dt))
-    right = np.where(small, 0.0, -v / w_safe * (1.0 - np.cos(w * dt)))
-    sn, cs = np.sin(psi), np.cos(psi)
-    return xz + np.stack([fwd * sn + right * cs, fwd * cs - right * sn], axis=1), psi + dpsi
 
 
 class OracleDriver:
@@ -279,7 +268,7 @@ class OracleDriver:
         room = np.full(len(o_K), np.inf)
         for k in range(steps):
             lin, ang = self._command(x_K, p_K, s_K, o_K, v_K)
-            x_K, p_K = _unicycle_K(x_K, p_K, lin, ang, dt)
+            x_K, p_K = world.unicycle_many(x_K, p_K, lin, ang, dt)
             s_K = _project(self.ep.route, self.s_V, x_K, s_K)
             room = np.minimum(room, np.linalg.norm(future[k][None] - x_K[:, None], axis=-1).min(axis=1))
         safe = room >= self.ROOM_M

@@ -154,4 +154,4 @@ def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, e
     path = np.asarray(path)
     reached = bool(np.linalg.norm(path - ep.goal_xz, axis=1).min() <= sim.success_radius_m)
     return EpisodeResult(ep.episode_id, method, outcome, length, ep.shortest_m,
-                         float(np.linalg.norm(xz - ep.goal_xz)), steps, path, reached or outcome == "success")
+                         float(np.linalg.norm(xz - ep.goal_xz)), steps, path, reached)

@@ -8,7 +8,6 @@ Map frame as in ``synth.city``: ground plane ``(x, z)`` metres, a yaw ``psi`` fa
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
@@ -46,15 +45,21 @@ def relative_to(p: np.ndarray, origin: np.ndarray, yaw: float, scale: float) -> 
 def unicycle(xz: np.ndarray, psi: float, command: Command, dt: float) -> tuple[np.ndarray, float]:
     """The pose after driving ``command`` (linear m/s, angular rad/s CCW = left) for ``dt`` seconds:
     the exact circular arc (a straight line when the angular rate is ~0)."""
-    v, w = float(command.linear), float(command.angular)
-    dpsi = -w * dt  # a left turn (w > 0) decreases psi
-    if abs(dpsi) < 1e-9:
-        fwd, right = v * dt, 0.0
-    else:
-        fwd, right = v / w * math.sin(w * dt), -v / w * (1.0 - math.cos(w * dt))
-    s, c = math.sin(psi), math.cos(psi)
-    step = np.array([fwd * s + right * c, fwd * c - right * s])
-    return np.asarray(xz, dtype=np.float64) + step, psi + dpsi
+    xz_K, psi_K = unicycle_many(np.asarray(xz, dtype=np.float64)[None], np.array([float(psi)]),
+                                np.array([float(command.linear)]), np.array([float(command.angular)]), dt)
+    return xz_K[0], float(psi_K[0])
+
+
+def unicycle_many(xz_Kx2: np.ndarray, psi_K: np.ndarray, v_K: np.ndarray, w_K: np.ndarray,
+                  dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``unicycle`` for K bodies at once, each with its own linear and angular rate."""
+    dpsi = -w_K * dt  # a left turn (w > 0) decreases psi
+    straight = np.abs(dpsi) < 1e-9
+    w_safe = np.where(straight, 1.0, w_K)
+    fwd = np.where(straight, v_K * dt, v_K / w_safe * np.sin(w_K * dt))
+    right = np.where(straight, 0.0, -v_K / w_safe * (1.0 - np.cos(w_K * dt)))
+    s, c = np.sin(psi_K), np.cos(psi_K)
+    return xz_Kx2 + np.stack([fwd * s + right * c, fwd * c - right * s], axis=1), psi_K + dpsi
 
 
 def hits_building(city: City, xz: np.ndarray, radius: float) -> bool:
