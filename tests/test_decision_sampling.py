@@ -89,3 +89,24 @@ def test_share_one_draws_every_non_arrival_sample_from_the_decisions(tmp_path, s
         assert turning == 1.0
     else:  # uniform starts over the 50 s before the goal: most windows are straight or already turned
         assert turning < 0.5
+
+
+def test_a_goal_seen_only_by_an_earlier_context_frame_still_makes_a_decision(tmp_path):
+    # 60 s in, the goal is far enough round the corner that the frames nearest the turn no longer
+    # see it, while the ones a few seconds earlier do
+    store = _turn_store(tmp_path / "s", goal_t=60)
+    goals = usable_goals(store, CFG)
+    starts = decision_starts(store, goals, CFG)[int(goals[0])]
+    poses = store.poses_1hz(0)
+    cur = starts + CFG.context - 1
+    rel = poses[60, [0, 2]] - poses[cur][:, [0, 2]]
+    yaw = headings(poses)[cur]
+    forward = rel[:, 0] * np.sin(yaw) + rel[:, 1] * np.cos(yaw)
+    right = rel[:, 0] * np.cos(yaw) - rel[:, 1] * np.sin(yaw)
+    bearing = np.rad2deg(np.arctan2(right, forward))
+    assert (bearing > 60.0).any()  # outside the current view: kept for the earlier frames' sake
+    first = starts.min()  # ... and the first frame of the earliest window does see it
+    rel0 = poses[60, [0, 2]] - poses[first, [0, 2]]
+    y0 = headings(poses)[first]
+    assert np.rad2deg(np.arctan2(rel0[0] * np.cos(y0) - rel0[1] * np.sin(y0),
+                                 rel0[0] * np.sin(y0) + rel0[1] * np.cos(y0))) <= 60.0

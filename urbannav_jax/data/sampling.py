@@ -189,8 +189,9 @@ def decision_starts(store: FeatureStore, goal_indices: np.ndarray, cfg: SamplerC
     """For each goal row: the non-arrival starts the sampler may draw (``draw_spec``'s range) whose
     window is a decision the instruction settles. The context is straight (heading change
     <= PAST_STRAIGHT_DEG), the horizon turns (>= FUTURE_TURN_DEG between the current and the last
-    future pose), and the goal's position lies in the current camera's view (bearing <=
-    GOAL_VIEW_DEG, distance <= GOAL_VIEW_M; occlusion is not known from poses). Uniform starts
+    future pose), and the goal's position lies in the view (bearing <= GOAL_VIEW_DEG, distance <=
+    GOAL_VIEW_M; occlusion is not known from poses) of at least one context frame: close to the
+    corner the goal has usually left a 120 degree view, and only the earlier frames show it. Uniform starts
     rarely land on such windows (4% of the embedded benchmark's), so a policy can learn to ignore
     the instruction at the turns it matters for; ``train.decision_share`` draws from them more often
     (docs/REFERENCE.md, "Reading the instruction at decisions").
@@ -211,11 +212,12 @@ def decision_starts(store: FeatureStore, goal_indices: np.ndarray, cfg: SamplerC
         cur = start + t - 1
         past = np.abs(np.rad2deg(yaw[cur] - yaw[start]))
         turn = np.abs(np.rad2deg(yaw[cur + h] - yaw[cur]))
-        rot = quat_to_matrix(poses[cur, 3:7])  # (n, 3, 3) camera-to-world
-        rel = np.einsum("nji,nj->ni", rot, poses[t_g, :3] - poses[cur, :3])[:, [0, 2]]  # goal, camera [x, z]
-        bearing = np.rad2deg(np.abs(np.arctan2(rel[:, 0], rel[:, 1])))
-        in_view = (rel[:, 1] > 0.5) & (bearing <= GOAL_VIEW_DEG) & (np.hypot(rel[:, 0], rel[:, 1]) <= GOAL_VIEW_M)
-        keep = (past <= PAST_STRAIGHT_DEG) & (turn >= FUTURE_TURN_DEG) & in_view
+        frames = start[:, None] + np.arange(t)  # (n, t) every context frame of each window
+        rot = quat_to_matrix(poses[frames, 3:7])  # (n, t, 3, 3) camera-to-world
+        rel = np.einsum("ntji,ntj->nti", rot, poses[t_g, :3] - poses[frames, :3])[..., [0, 2]]  # goal, camera [x, z]
+        bearing = np.rad2deg(np.abs(np.arctan2(rel[..., 0], rel[..., 1])))
+        in_view = (rel[..., 1] > 0.5) & (bearing <= GOAL_VIEW_DEG) & (np.hypot(rel[..., 0], rel[..., 1]) <= GOAL_VIEW_M)
+        keep = (past <= PAST_STRAIGHT_DEG) & (turn >= FUTURE_TURN_DEG) & in_view.any(1)
         if keep.any():
             out[int(g)] = start[keep]
     return out
