@@ -8,10 +8,11 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from test_losses import make_case
 from test_policy import SMALL, make_batch
 
-from urbannav_jax.config import LossConfig
+from urbannav_jax.config import ConfigError, LossConfig, load_config
 from urbannav_jax.models import policy
 from urbannav_jax.training import losses
 
@@ -50,3 +51,42 @@ def test_goal_loss_is_one_minus_cosine_over_in_view_goals_only():
 def test_no_goal_term_without_the_head():
     outputs, batch = make_case()
     assert "goal" not in losses.loss_terms(outputs, batch, LossConfig())
+
+
+def _film_rows(cfg, variables, batch):
+    """The FiLM blocks' output, captured: (B, A) or (B, T, A)."""
+    module = policy.make_module(cfg, batch.obs.shape[-1], batch.text.shape[-1], batch.obs.shape[1],
+                                batch.waypoints.shape[1])
+    _, state = module.apply(variables, jnp.asarray(batch.obs), jnp.asarray(batch.text), jnp.asarray(batch.past),
+                            train=False, capture_intermediates=lambda m, _: m.name == "film",
+                            mutable=["intermediates"])
+    return np.asarray(state["intermediates"]["film"]["__call__"][0])
+
+
+def test_film_context_modulates_every_frame_with_the_same_blocks():
+    batch = make_batch()
+    cfg = dataclasses.replace(SMALL, film_context=True)
+    variables = policy.init(jax.random.key(0), batch, cfg)
+    assert "vision_compress" not in variables["params"]  # one projection for all frames
+    rows = _film_rows(cfg, variables, batch)
+    b, t = batch.obs.shape[:2]
+    assert rows.shape == (b, t, SMALL.attn_dim)
+    # each frame's row depends on that frame and the text only: the current frame's blocks, per frame
+    obs = np.array(batch.obs)
+    obs[:, 0] += 1.0
+    moved = _film_rows(cfg, variables, batch._replace(obs=obs))
+    assert not np.allclose(moved[:, 0], rows[:, 0])
+    np.testing.assert_allclose(moved[:, 1:], rows[:, 1:], rtol=1e-6, atol=1e-6)
+    text = np.array(batch.text) + 1.0  # and every frame's row reads the text
+    assert (~np.isclose(_film_rows(cfg, variables, batch._replace(text=text)), rows).all(-1)).all()
+    # off (the authors' layout): only the current frame is modulated
+    plain = policy.init(jax.random.key(0), batch, SMALL)
+    assert _film_rows(SMALL, plain, batch).shape == (b, SMALL.attn_dim)
+    out = policy.apply(variables, batch, cfg, train=False)
+    assert out.waypoints.shape == policy.apply(plain, batch, SMALL, train=False).waypoints.shape
+
+
+@pytest.mark.parametrize("overrides", [["model.fusion=mlp"], ["model.film=false"], ["model.policy=vint_clip"]])
+def test_film_context_needs_the_film_fusion(overrides):
+    with pytest.raises(ConfigError, match="model.film_context"):
+        load_config(overrides=["model.film_context=true", *overrides])

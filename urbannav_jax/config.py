@@ -125,6 +125,11 @@ class ModelConfig:
     # fusion=film it reads the FiLM-modulated current frame alone, so only the text can tell it which
     # landmark is meant (docs/REFERENCE.md, "Reading the instruction at decisions"); not the authors'
     goal_head: bool = False
+    # fusion=film: the same FiLM blocks (and projection) modulate every context frame, not only the
+    # current one. Close to a corner the named landmark has usually left the view, and only earlier
+    # frames show on which side it was; unmodulated, those frames cannot say where the text's landmark
+    # stands (docs/REFERENCE.md, "Reading the instruction at decisions"); not the authors'
+    film_context: bool = False
     # > 1: the waypoint head predicts this many alternative paths and a score for each, trained
     # winner-takes-all (the path nearest the truth is regressed, the scores learn which it was),
     # and the best-scored path is the prediction. At a corner the walkers go several ways: one
@@ -746,6 +751,10 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
     if m.attn_dim % m.num_heads:
         fail("model.attn_dim" if "model.attn_dim" in sources else "model.num_heads",
              f"model.attn_dim={m.attn_dim} is not divisible by model.num_heads={m.num_heads}")
+    if m.film_context and (m.policy != "urbannav" or m.fusion != "film" or not m.film):
+        fail("model.film_context", f"model.film_context=true modulates the context frames with the FiLM blocks of "
+             f"model.fusion='film' (with model.film=true), not of model.policy={m.policy!r}, "
+             f"model.fusion={m.fusion!r}, model.film={m.film}; expected false")
     if m.waypoint_modes > 1 and m.policy != "urbannav":
         fail("model.waypoint_modes", f"model.waypoint_modes={m.waypoint_modes}: several paths are an option of "
              f"the UrbanNav policy, not of model.policy={m.policy!r}; expected 1")

@@ -274,9 +274,10 @@ class FiLM(nn.Module):
 
     @nn.compact
     def __call__(self, h_BxA: jax.Array, text_BxDt: jax.Array) -> jax.Array:
-        b, a = h_BxA.shape
+        """h (B, A), or (B, ..., A): every vector of a sample gets that sample's modulation."""
+        b, a = h_BxA.shape[0], h_BxA.shape[-1]
         film = Linear(2 * self.num_blocks * a, dtype=self.dtype, name="generator")(text_BxDt)
-        film_BxKx2xA = film.reshape(b, self.num_blocks, 2, a)
+        film_BxKx2xA = film.reshape(b, self.num_blocks, 2, *([1] * (h_BxA.ndim - 2)), a)
         for k in range(self.num_blocks):
             gamma, beta = film_BxKx2xA[:, k, 0], film_BxKx2xA[:, k, 1]
             u = Linear(a, dtype=self.dtype, name=f"block_{k}")(h_BxA)

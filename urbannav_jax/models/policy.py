@@ -222,12 +222,17 @@ class UrbanNavPolicy(nn.Module):
 
     def _film_tokens(self, obs: jax.Array, text: jax.Array, train: bool) -> tuple[jax.Array, int, jax.Array]:
         cfg = self.cfg
-        current = layers.Linear(cfg.attn_dim, dtype=self._dtype(), name="current_proj")(obs[:, -1])
-        if cfg.film:
-            current = layers.FiLM(cfg.film_blocks, self._dtype(), name="film")(current, text)
-        earlier = obs[:, :-1]
-        if cfg.attn_dim != self.d_v:
-            earlier = self._vision_compress(earlier)
+        if cfg.film_context:  # every frame through the current frame's projection and FiLM blocks
+            frames = layers.Linear(cfg.attn_dim, dtype=self._dtype(), name="current_proj")(obs)
+            frames = layers.FiLM(cfg.film_blocks, self._dtype(), name="film")(frames, text)
+            current, earlier = frames[:, -1], frames[:, :-1]
+        else:
+            current = layers.Linear(cfg.attn_dim, dtype=self._dtype(), name="current_proj")(obs[:, -1])
+            if cfg.film:
+                current = layers.FiLM(cfg.film_blocks, self._dtype(), name="film")(current, text)
+            earlier = obs[:, :-1]
+            if cfg.attn_dim != self.d_v:
+                earlier = self._vision_compress(earlier)
         tokens = jnp.concatenate([current[:, None], earlier, self._text_token(text, train)[:, None]], axis=1)
         return self._fuse(tokens, train), 1, current
 
