@@ -1,7 +1,8 @@
 """Open-loop check at the decisions: on the benchmark's own test walks, the windows whose past is
 straight and whose future turns (an intersection decision), and whether a policy predicts the
-side of the turn. Where the walkers' turns are set by the goal landmark, only the instruction
-tells the side: a text-blind policy is at chance there, a policy that reads it is not.
+side of the turn. The walkers' turns are set by the goal landmark: a text-blind policy can only
+guess the side from the street's layout (where a corner leaves one way open), a policy that reads
+the instruction can also find the named landmark in the views.
 
     python -m urbannav_jax.sim.decision_windows runs/urbannav_small runs/urbannav_small_text_blind
     python -m urbannav_jax.sim.decision_windows runs/urbannav_small --split train   # memorised?
@@ -9,9 +10,15 @@ tells the side: a text-blind policy is at chance there, a policy that reads it i
 For each run: windows (current frame i, 8 past, 8 future at 1 Hz, the goal the sampler would
 pair: the next goal event at least 11 s ahead), turn-side accuracy (sign of the lateral offset
 of the last waypoint), final-waypoint error in steps, the median share of the turn's sideways
-reach that the last waypoint predicts, with the goal visible or not at frame i.
+reach that the last waypoint predicts, split by what the context showed of the goal: visible at
+frame i, visible only in an earlier context frame, or in none of them.
 ``--split train`` scores the training walks: a policy that is as right there with shuffled
 instructions as with the true ones has memorised its walks' turns instead of reading the text.
+
+``text_reader`` is what reading the text alone gets from the views: the side of the context's
+strongest match to the instruction's meaning, read off the noise-free scene vectors (the landmark
+block: meaning x bearing x range) with the true text latent. The street's layout, which a
+text-blind policy reads too, is not in it: a policy may do better by using both.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ from urbannav_jax.runtime import bundle
 from urbannav_jax.sim.cli import ClosedLoopError, load_policy
 from urbannav_jax.sim.world import relative_to
 from urbannav_jax.synth.build import Encoders, split_trajectory
-from urbannav_jax.synth.render import landmark_visibility
+from urbannav_jax.synth.render import BEARINGS, RANGES, landmark_visibility
 
 
 def _windows(tr, enc, context: int, pred: int):
@@ -41,12 +48,33 @@ def _windows(tr, enc, context: int, pred: int):
         nxt = [k for t_g, k in goals if t_g >= i + 11]
         if past_turn > PAST_STRAIGHT_DEG or abs(fut_turn) < FUTURE_TURN_DEG or not nxt:
             continue
-        lm = tr.target_landmarks[nxt[0]]
-        vis = float(landmark_visibility(tr.city, xz[i:i + 1], yaw[i:i + 1], np.array([lm]))[0, 0]) > 0.5
-        rows.append((tr.visual[i - context + 1: i + 1], enc.text([tr.targets[nxt[0]].instruction])[0],
-                     relative_to(xz[i - context + 1: i + 1], xz[i], yaw[i], scale),
-                     relative_to(xz[i + 1: i + 1 + pred], xz[i], yaw[i], scale), vis))
+        lm, ctx = tr.target_landmarks[nxt[0]], slice(i - context + 1, i + 1)
+        vis = landmark_visibility(tr.city, xz[ctx], yaw[ctx], np.array([lm]))[:, 0] > 0.5  # (context,)
+        instruction = tr.targets[nxt[0]].instruction
+        rows.append((tr.visual[ctx], enc.text([instruction])[0], relative_to(xz[ctx], xz[i], yaw[i], scale),
+                     relative_to(xz[i + 1: i + 1 + pred], xz[i], yaw[i], scale),
+                     2 if vis[-1] else 1 if vis.any() else 0, _reader_side(tr, enc, ctx, instruction)))
     return rows
+
+
+def _reader_side(tr, enc, ctx: slice, instruction: str) -> float:
+    """Sign of the bearing (+1 right) where the context's noise-free landmark block matches the
+    instruction's latent best, over all its frames and bearings."""
+    xz, yaw = tr.walk.frames()
+    k = enc.concepts.dim
+    scene = enc.visual.scene(tr.city, xz[ctx], yaw[ctx], tr.walk.clock + np.arange(len(xz))[ctx])
+    block = scene[:, :k * len(BEARINGS) * len(RANGES)].reshape(-1, len(BEARINGS), len(RANGES), k)
+    match = (block @ enc.text.latent(instruction)).sum(2)  # (context, bearings)
+    return float(np.sign(BEARINGS[np.unravel_index(np.argmax(match), match.shape)[1]]))
+
+
+def _by_sight(side_ok: np.ndarray, seen: np.ndarray) -> dict[str, float | None]:
+    """Turn-side accuracy over all windows and by what the context showed of the goal."""
+    out: dict[str, float | None] = {"turn_side_accuracy": float(side_ok.mean())}
+    for code, name in ((2, "goal_visible"), (1, "goal_seen_earlier"), (0, "goal_unseen")):
+        m = seen == code
+        out[f"turn_side_accuracy_{name}"] = float(side_ok[m].mean()) if m.any() else None
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -72,8 +100,11 @@ def main(argv: list[str] | None = None) -> int:
         raise ClosedLoopError(f"{args.run_dirs[0]}: no decision windows in the first {args.walks} {args.split} "
                               "walks of each city (a straight context, then a turn of 45 degrees or more); "
                               "give more --walks")
-    obs, text, past, fut, vis = (np.stack([r[k] for r in rows]) for k in range(5))
-    report = {"split": args.split, "windows": len(rows), "goal_visible_share": float(vis.mean())}
+    obs, text, past, fut, seen, reader = (np.stack([r[k] for r in rows]) for k in range(6))
+    truth = np.sign(fut[:, -1, 0])
+    report = {"split": args.split, "windows": len(rows),
+              "goal_visible_share": float((seen == 2).mean()), "goal_seen_earlier_share": float((seen == 1).mean()),
+              "text_reader": _by_sight(reader == truth, seen)}
     rng = np.random.default_rng(0)
     shuffled = text[rng.permutation(len(text))]
     for d, (pol, _) in zip(args.run_dirs, policies):
@@ -81,15 +112,13 @@ def main(argv: list[str] | None = None) -> int:
             out = pol(**{bundle.OBS_FEATURES: obs.astype(np.float32), bundle.TEXT_FEATURE: t.astype(np.float32),
                          bundle.PAST_POSES: past.astype(np.float32)})
             wp = out[bundle.WAYPOINTS]
-            side_ok = np.sign(wp[:, -1, 0]) == np.sign(fut[:, -1, 0])
+            side_ok = np.sign(wp[:, -1, 0]) == truth
             fde = np.linalg.norm(wp[:, -1] - fut[:, -1], axis=1)
             report[f"{pol.cfg.train.name or d.name}{label}"] = {
-                "turn_side_accuracy": float(side_ok.mean()), "final_error_steps": float(fde.mean()),
+                **_by_sight(side_ok, seen), "final_error_steps": float(fde.mean()),
                 # how much of the turn's sideways reach the last waypoint predicts (1: all of it; a
                 # blend of the walkers' choices at the corner gives less, and drives straight on)
-                "turn_reach_median": float(np.median(wp[:, -1, 0] / fut[:, -1, 0])),
-                "turn_side_accuracy_goal_visible": float(side_ok[vis].mean()) if vis.any() else None,
-                "turn_side_accuracy_goal_hidden": float(side_ok[~vis].mean()) if (~vis).any() else None}
+                "turn_reach_median": float(np.median(wp[:, -1, 0] / fut[:, -1, 0]))}
     text_out = json.dumps(report, indent=2)
     print(text_out)
     if args.out:
