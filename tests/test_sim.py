@@ -350,3 +350,33 @@ def test_reach_counts_coming_by_the_landmark_even_without_stopping(enc):
     table = decisions_table(breakdown([ep], [r, reckless]), "seen")
     col = [c.key for c in table.columns].index(f"d{ep.bucket}_reach")
     assert [row[col] for row in table.rows] == [100.0, 0.0]
+
+
+def test_a_turn_counts_as_taken_only_along_the_routes_way():
+    from urbannav_jax.sim.rollout import turn_vertices, turns
+
+    route = np.array([[0.0, 0.0], [0.0, 20.0], [15.0, 20.0], [15.0, 21.0]])  # a right turn at (0, 20)
+    assert list(turn_vertices(route)) == [1]  # the last one, 1 m before the end, is the stop's business
+    line = lambda a, b, n=80: np.linspace(a, b, n)  # noqa: E731
+    followed = np.concatenate([line([0, 0], [0, 20]), line([0, 20], [10, 20])])
+    straight_on = line([0, 0], [0, 40])
+    short = line([0, 0], [0, 14])
+    cut = np.concatenate([line([0, 0], [0, 17.5]), line([0, 17.5], [2.5, 20]), line([2.5, 20], [10, 20])])
+    assert turns(route, followed) == (1, 1)  # came to the turn and took it
+    assert turns(route, straight_on) == (1, 0)  # came to it and walked on across the street
+    assert turns(route, short) == (0, 0)  # stopped (or collided) before the corner
+    assert turns(route, cut) == (1, 1)  # rounding the corner is still taking it
+    assert turns(np.array([[0.0, 0.0], [0.0, 30.0]]), straight_on) == (0, 0)  # no turn on the route
+
+
+def test_the_decisions_table_scores_the_turns():
+    from urbannav_jax.sim.scoring import breakdown, decisions_table
+
+    ep = E.draw_episode(TINY, "seen", "normal", 0, 0)
+    rs = [EpisodeResult(ep.episode_id, m, "timeout", 1.0, 1.0, 1.0, 1, np.zeros((0, 2)), False, came, took)
+          for m, came, took in (("a", 2, 1), ("b", 0, 0))]
+    table = decisions_table(breakdown([ep], rs), "seen")
+    keys = [c.key for c in table.columns]
+    assert [row[keys.index("turns_taken")] for row in table.rows][0] == 50.0
+    assert [row[keys.index("turns_n")] for row in table.rows] == [2.0, 0.0]
+    assert np.isnan(table.rows[1][keys.index("turns_taken")])

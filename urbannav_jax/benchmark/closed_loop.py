@@ -33,14 +33,16 @@ ORACLE = "oracle"
 def _key(plan: Plan, episodes: int, params_sha256: str | None) -> dict[str, Any]:
     from urbannav_jax.sim.agents import SimConfig
 
+    # "scored": what a cached result holds; results cached before the route turns were scored are driven again
     return {"episodes_per_condition": episodes, "seed": SEED, "params_sha256": params_sha256,
-            "sim": dataclasses.asdict(SimConfig()), "synth": config_lib.to_dict(plan.base)["synth"]}
+            "sim": dataclasses.asdict(SimConfig()), "synth": config_lib.to_dict(plan.base)["synth"],
+            "scored": "turns"}
 
 
 def _to_json(results) -> list[dict]:
     return [{"episode_id": r.episode_id, "method": r.method, "outcome": r.outcome, "path_m": r.path_m,
              "shortest_m": r.shortest_m, "final_distance_m": r.final_distance_m, "steps": r.steps,
-             "reached": r.reached} for r in results]
+             "reached": r.reached, "turns_reached": r.turns_reached, "turns_taken": r.turns_taken} for r in results]
 
 
 def _from_json(rows: list[dict]):

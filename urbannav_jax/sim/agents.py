@@ -175,11 +175,11 @@ class PolicyDriver:
 # ----------------------------------------------------------------------------- the oracle
 
 
-def _arclength(route: np.ndarray) -> np.ndarray:
+def arclength(route: np.ndarray) -> np.ndarray:
     return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))]
 
 
-def _points_at(route: np.ndarray, s_V: np.ndarray, s_K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def points_at(route: np.ndarray, s_V: np.ndarray, s_K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(K, 2) points at arc lengths ``s_K`` of the polyline and their unit right-hand normals."""
     s_K = np.clip(s_K, 0.0, s_V[-1])
     k = np.clip(np.searchsorted(s_V, s_K, side="right") - 1, 0, len(route) - 2)
@@ -188,8 +188,8 @@ def _points_at(route: np.ndarray, s_V: np.ndarray, s_K: np.ndarray) -> tuple[np.
     return route[k] + t * (s_K - s_V[k])[:, None], np.stack([t[:, 1], -t[:, 0]], axis=1)
 
 
-def _project(route: np.ndarray, s_V: np.ndarray, xz_K: np.ndarray, near_K: np.ndarray | None = None,
-             window: float = 6.0) -> np.ndarray:
+def project_onto(route: np.ndarray, s_V: np.ndarray, xz_K: np.ndarray, near_K: np.ndarray | None = None,
+                 window: float = 6.0) -> np.ndarray:
     """(K,) arc length of the route point nearest each of ``xz_K``. With ``near_K`` (the arc
     lengths a moment ago) only segments within ``window`` metres of it count, so a route that comes
     back close to itself (a corner, a crossing) cannot make the progress jump."""
@@ -220,19 +220,19 @@ class OracleDriver:
 
     def __init__(self, episode: Episode, sim: SimConfig, city):
         self.ep, self.sim, self.city = episode, sim, city
-        self.s_V = _arclength(episode.route)
+        self.s_V = arclength(episode.route)
         self.max_offset = max(city.sidewalk / 2 - sim.body_radius_m - 0.15, 0.0)
         self.offset, self.speed, self._calls = 0.0, sim.step_length_m, 0
         self.s = 0.0
 
     def progress(self, xz: np.ndarray) -> float:
         """Arc length of the route point nearest ``xz`` (globally: for scoring and diagnostics)."""
-        return float(_project(self.ep.route, self.s_V, np.asarray(xz, dtype=np.float64)[None])[0])
+        return float(project_onto(self.ep.route, self.s_V, np.asarray(xz, dtype=np.float64)[None])[0])
 
     def _command(self, xz, psi, s, offset, v):
         """Pure pursuit towards the route point LOOKAHEAD_M ahead, shifted by ``offset`` to the
         right; all arrays over K candidates. (linear, angular) speeds."""
-        p, n = _points_at(self.ep.route, self.s_V, s + self.LOOKAHEAD_M)
+        p, n = points_at(self.ep.route, self.s_V, s + self.LOOKAHEAD_M)
         target = p + offset[:, None] * n - xz
         sn, cs = np.sin(psi), np.cos(psi)
         fwd = target[:, 0] * sn + target[:, 1] * cs
@@ -269,7 +269,7 @@ class OracleDriver:
         for k in range(steps):
             lin, ang = self._command(x_K, p_K, s_K, o_K, v_K)
             x_K, p_K = world.unicycle_many(x_K, p_K, lin, ang, dt)
-            s_K = _project(self.ep.route, self.s_V, x_K, s_K)
+            s_K = project_onto(self.ep.route, self.s_V, x_K, s_K)
             room = np.minimum(room, np.linalg.norm(future[k][None] - x_K[:, None], axis=-1).min(axis=1))
         safe = room >= self.ROOM_M
         key = np.where(safe, 0.0, 1.0) * 1e6 \
@@ -279,7 +279,7 @@ class OracleDriver:
 
     def act(self, xz: np.ndarray, psi: float, clock: float) -> tuple[Command, bool]:
         xz = np.asarray(xz, dtype=np.float64)
-        self.s = float(_project(self.ep.route, self.s_V, xz[None], np.array([self.s]))[0])
+        self.s = float(project_onto(self.ep.route, self.s_V, xz[None], np.array([self.s]))[0])
         if self.s >= self.s_V[-1] - self.sim.oracle_stop_before_m:
             return Command(0.0, 0.0), True
         v = min(self.sim.step_length_m, self.sim.max_v)

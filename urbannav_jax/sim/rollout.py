@@ -4,6 +4,11 @@ with collision checks, and judge the stop.
 Outcomes: ``success`` (stopped within ``success_radius_m`` of the landmark with it within
 ``facing_deg`` of the view axis and on its street side), ``wrong_stop`` (stopped elsewhere),
 ``building`` / ``pedestrian`` (a collision ends the episode), ``timeout``.
+
+Turns: at each corner where the route turns, the one choice the instruction settles, whether the
+agent, still on the route, got there (``turns_reached``) and went the route's way
+(``turns_taken``). Success needs every turn, no collision and the right stop; the turns alone tell
+a policy that reads the instruction from one that guesses, whatever ends its episode later.
 """
 
 from __future__ import annotations
@@ -15,7 +20,15 @@ import numpy as np
 
 from urbannav_jax.runtime.controller import Command
 from urbannav_jax.sim import world
-from urbannav_jax.sim.agents import OracleDriver, PolicyDriver, SimConfig, render_pixels
+from urbannav_jax.sim.agents import (
+    OracleDriver,
+    PolicyDriver,
+    SimConfig,
+    arclength,
+    points_at,
+    project_onto,
+    render_pixels,
+)
 from urbannav_jax.sim.episodes import Episode, city
 from urbannav_jax.synth.build import Encoders
 from urbannav_jax.synth.render import in_view
@@ -36,6 +49,8 @@ class EpisodeResult:
     # came within the success radius of the landmark at some point, stopped there or not: whether
     # the route was found, apart from where the agent stopped
     reached: bool = False
+    turns_reached: int = 0  # the route's turns the agent came to while on the route
+    turns_taken: int = 0  # ... and followed
 
     @property
     def success(self) -> bool:
@@ -53,6 +68,43 @@ class EpisodeResult:
 def spl(success: bool, shortest_m: float, path_m: float) -> float:
     """Success weighted by path length: ``S * l / max(p, l)``."""
     return float(success) * shortest_m / max(path_m, shortest_m) if shortest_m > 0 else float(success)
+
+
+TURN_DEG = 45.0  # a route vertex where the heading changes this much is a turn
+ON_ROUTE_M = 3.0  # farther from the route than this, the agent has left it (a sidewalk and a half)
+AT_TURN_M = 3.0  # this close before the corner (along the route), the agent has come to the turn
+PAST_TURN_M = 2.0  # this far along the outgoing street, it has taken it: straight on never gets there
+LAST_LEG_M = 6.0  # a turn this close to the route's end is not scored: the stop there is (success radius)
+
+
+def turn_vertices(route: np.ndarray) -> np.ndarray:
+    """Indices of the route's inner vertices where its heading changes by at least TURN_DEG,
+    at least LAST_LEG_M of route before its end."""
+    seg = np.diff(route, axis=0)
+    seg = seg / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-12)
+    cos = (seg[:-1] * seg[1:]).sum(1)
+    v = np.flatnonzero(cos < math.cos(math.radians(TURN_DEG))) + 1
+    s_V = arclength(route)
+    return v[s_V[-1] - s_V[v] >= LAST_LEG_M]
+
+
+def turns(route: np.ndarray, path: np.ndarray, sample_m: float = 0.5) -> tuple[int, int]:
+    """(reached, taken) over the route's turns for the agent's ``path`` (K, 2), followed until
+    it first leaves the route."""
+    corners = turn_vertices(route)
+    if not len(corners) or len(path) < 2:
+        return 0, 0
+    s_V = arclength(route)
+    step = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    keep = np.r_[0, np.flatnonzero(np.diff(np.floor(np.cumsum(step) / sample_m)) > 0) + 1]
+    best, s = 0.0, 0.0
+    for xz in path[keep]:
+        s = float(project_onto(route, s_V, xz[None], np.array([s]), window=3.0 * sample_m + 3.0)[0])
+        if np.linalg.norm(points_at(route, s_V, np.array([s]))[0][0] - xz) > ON_ROUTE_M:
+            break
+        best = max(best, s)
+    at = s_V[corners]
+    return int((best >= at - AT_TURN_M).sum()), int((best >= at + PAST_TURN_M).sum())
 
 
 def time_limit_steps(ep: Episode, sim: SimConfig) -> int:
@@ -154,4 +206,4 @@ def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, e
     path = np.asarray(path)
     reached = bool(np.linalg.norm(path - ep.goal_xz, axis=1).min() <= sim.success_radius_m)
     return EpisodeResult(ep.episode_id, method, outcome, length, ep.shortest_m,
-                         float(np.linalg.norm(xz - ep.goal_xz)), steps, path, reached)
+                         float(np.linalg.norm(xz - ep.goal_xz)), steps, path, reached, *turns(ep.route, path))

@@ -21,17 +21,21 @@ class Score:
     spl: float
     collision: float
     reached: float  # came within the success radius of the landmark, stopped there or not
+    turns: float = float("nan")  # share of the route turns come to that were taken (rollout.turns)
+    turns_reached: int = 0
 
     def to_json(self) -> dict:
         return {"episodes": self.episodes, "success": self.success, "spl": self.spl, "collision": self.collision,
-                "reached": self.reached}
+                "reached": self.reached, "turns": self.turns, "turns_reached": self.turns_reached}
 
 
 def score(results: Sequence[EpisodeResult]) -> Score:
     if not results:
         return Score(0, float("nan"), float("nan"), float("nan"), float("nan"))
+    came = sum(r.turns_reached for r in results)
+    taken = sum(r.turns_taken for r in results) / came if came else float("nan")
     return Score(len(results), *(float(np.mean([getattr(r, k) for r in results]))
-                                 for k in ("success", "spl", "collision", "reached")))
+                                 for k in ("success", "spl", "collision", "reached")), taken, came)
 
 
 def breakdown(episodes: Sequence[Episode], results: Sequence[EpisodeResult]) -> dict:
@@ -78,11 +82,13 @@ def conditions_table(bd: dict, split: str) -> Table:
 
 
 def decisions_table(bd: dict, split: str) -> Table:
-    """Rows: methods; column groups: decision buckets over all conditions, SR / SPL / Reach / n."""
+    """Rows: methods; column groups: decision buckets over all conditions, SR / SPL / Reach / n,
+    then the route turns over all episodes: the share taken of those come to, and how many."""
     cols = [Column("method", "method")]
     for b in (*BUCKETS, "all"):
         cols += [Column(f"d{b}_sr", "SR", f"{b} decisions"), Column(f"d{b}_spl", "SPL", f"{b} decisions"),
                  Column(f"d{b}_reach", "Reach", f"{b} decisions"), Column(f"d{b}_n", "n", f"{b} decisions")]
+    cols += [Column("turns_taken", "taken", "turns"), Column("turns_n", "n", "turns")]
     rows = []
     for m in bd:
         cells: list = [m]
@@ -90,10 +96,14 @@ def decisions_table(bd: dict, split: str) -> Table:
             s = bd[m].get(split, {}).get("all", {}).get(b)
             cells += [float("nan")] * 4 if s is None else [_pct(s.success), _pct(s.spl), _pct(s.reached),
                                                            float(s.episodes)]
+        s = bd[m].get(split, {}).get("all", {}).get("all")
+        cells += [float("nan")] * 2 if s is None else [_pct(s.turns), float(s.turns_reached)]
         rows.append(tuple(cells))
     return Table(tuple(cols), tuple(rows), caption=f"Closed loop, {split} cities, all conditions, by the "
                  "number of intersection decisions on the route: SR, SPL and Reach (came within the success "
-                 "radius of the landmark, stopped there or not) in percent, n episodes")
+                 "radius of the landmark, stopped there or not) in percent, n episodes; turns: of the corners "
+                 "where the route turns that the agent came to on the route, the percent it turned the route's "
+                 "way, and their number")
 
 
 def to_json(bd: dict) -> dict:
