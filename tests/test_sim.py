@@ -362,11 +362,30 @@ def test_a_turn_counts_as_taken_only_along_the_routes_way():
     straight_on = line([0, 0], [0, 40])
     short = line([0, 0], [0, 14])
     cut = np.concatenate([line([0, 0], [0, 17.5]), line([0, 17.5], [2.5, 20]), line([2.5, 20], [10, 20])])
-    assert turns(route, followed) == (1, 1)  # came to the turn and took it
-    assert turns(route, straight_on) == (1, 0)  # came to it and walked on across the street
-    assert turns(route, short) == (0, 0)  # stopped (or collided) before the corner
-    assert turns(route, cut) == (1, 1)  # rounding the corner is still taking it
-    assert turns(np.array([[0.0, 0.0], [0.0, 30.0]]), straight_on) == (0, 0)  # no turn on the route
+    sight = np.array([True])
+    assert turns(route, followed, sight) == (1, 1, 1, 1)  # came to the turn and took it
+    assert turns(route, straight_on, sight) == (1, 0, 1, 0)  # came to it and walked on across the street
+    assert turns(route, short, sight) == (0, 0, 0, 0)  # stopped (or collided) before the corner
+    assert turns(route, cut) == (1, 1, 0, 0)  # rounding the corner is still taking it; not in sight
+    assert turns(np.array([[0.0, 0.0], [0.0, 30.0]]), straight_on) == (0, 0, 0, 0)  # no turn on the route
+
+
+def test_a_turn_is_in_sight_when_the_goal_shows_on_the_approach(monkeypatch):
+    from urbannav_jax.sim import rollout
+
+    route = np.array([[0.0, 0.0], [0.0, 20.0], [15.0, 20.0], [15.0, 40.0]])  # right, then left
+    seen_from = {}
+
+    def visibility(c, xz, yaw, idx):  # "visible" from cameras facing +z whose z passes a threshold
+        return ((np.abs(yaw) < 0.1) & (xz[:, 1] >= seen_from["z"]))[:, None].astype(float)
+
+    monkeypatch.setattr(rollout, "landmark_visibility", visibility)
+    seen_from["z"] = 12.0  # within the last 15 m before the first corner, facing along the street
+    assert list(rollout.turns_in_sight(None, route, 0)) == [True, False]  # the second approach faces +x
+    seen_from["z"] = 4.0  # only from farther back than the walkers choose their goals
+    monkeypatch.setattr(rollout, "landmark_visibility",
+                        lambda c, xz, yaw, idx: (xz[:, 1] < seen_from["z"])[:, None].astype(float))
+    assert list(rollout.turns_in_sight(None, route, 0)) == [False, False]
 
 
 def test_the_decisions_table_scores_the_turns():

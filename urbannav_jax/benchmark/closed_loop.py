@@ -42,7 +42,9 @@ def _key(plan: Plan, episodes: int, params_sha256: str | None) -> dict[str, Any]
 def _to_json(results) -> list[dict]:
     return [{"episode_id": r.episode_id, "method": r.method, "outcome": r.outcome, "path_m": r.path_m,
              "shortest_m": r.shortest_m, "final_distance_m": r.final_distance_m, "steps": r.steps,
-             "reached": r.reached, "turns_reached": r.turns_reached, "turns_taken": r.turns_taken} for r in results]
+             "reached": r.reached, "turns_reached": r.turns_reached, "turns_taken": r.turns_taken,
+             "sighted_turns_reached": r.sighted_turns_reached, "sighted_turns_taken": r.sighted_turns_taken}
+            for r in results]
 
 
 def _from_json(rows: list[dict]):

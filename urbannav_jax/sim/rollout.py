@@ -8,7 +8,10 @@ Outcomes: ``success`` (stopped within ``success_radius_m`` of the landmark with 
 Turns: at each corner where the route turns, the one choice the instruction settles, whether the
 agent, still on the route, got there (``turns_reached``) and went the route's way
 (``turns_taken``). Success needs every turn, no collision and the right stop; the turns alone tell
-a policy that reads the instruction from one that guesses, whatever ends its episode later.
+a policy that reads the instruction from one that guesses, whatever ends its episode later. A turn
+is in sight when the goal is visible from the route in the last ``walks.LOOKAHEAD`` metres before
+the corner, looking along it: where the walkers choose their goals from. Elsewhere no view shows
+the way, and only the in-sight turns (``sighted_*``) can reward reading the instruction.
 """
 
 from __future__ import annotations
@@ -30,8 +33,9 @@ from urbannav_jax.sim.agents import (
     render_pixels,
 )
 from urbannav_jax.sim.episodes import Episode, city
+from urbannav_jax.synth import walks
 from urbannav_jax.synth.build import Encoders
-from urbannav_jax.synth.render import in_view
+from urbannav_jax.synth.render import in_view, landmark_visibility
 
 OUTCOMES = ("success", "wrong_stop", "building", "pedestrian", "timeout")
 
@@ -51,6 +55,8 @@ class EpisodeResult:
     reached: bool = False
     turns_reached: int = 0  # the route's turns the agent came to while on the route
     turns_taken: int = 0  # ... and followed
+    sighted_turns_reached: int = 0  # the same over the turns in sight of the goal
+    sighted_turns_taken: int = 0
 
     @property
     def success(self) -> bool:
@@ -88,12 +94,27 @@ def turn_vertices(route: np.ndarray) -> np.ndarray:
     return v[s_V[-1] - s_V[v] >= LAST_LEG_M]
 
 
-def turns(route: np.ndarray, path: np.ndarray, sample_m: float = 0.5) -> tuple[int, int]:
-    """(reached, taken) over the route's turns for the agent's ``path`` (K, 2), followed until
-    it first leaves the route."""
+def turns_in_sight(c, route: np.ndarray, goal: int) -> np.ndarray:
+    """(T,) bool over ``turn_vertices(route)``: the goal is visible from the route in the last
+    ``walks.LOOKAHEAD`` metres before the corner, looking along the route."""
+    out = []
+    for j in turn_vertices(route):
+        d = route[j] - route[j - 1]
+        length = float(np.linalg.norm(d))
+        u = d / max(length, 1e-12)
+        back = np.arange(0.0, min(walks.LOOKAHEAD, length), 1.0)
+        yaw = np.full(len(back), math.atan2(u[0], u[1]))
+        out.append(bool((landmark_visibility(c, route[j] - back[:, None] * u, yaw, np.array([goal])) > 0.5).any()))
+    return np.asarray(out, dtype=bool)
+
+
+def turns(route: np.ndarray, path: np.ndarray, in_sight: np.ndarray | None = None,
+          sample_m: float = 0.5) -> tuple[int, int, int, int]:
+    """(reached, taken, reached in sight, taken in sight) over the route's turns for the agent's
+    ``path`` (K, 2), followed until it first leaves the route; ``in_sight`` from ``turns_in_sight``."""
     corners = turn_vertices(route)
     if not len(corners) or len(path) < 2:
-        return 0, 0
+        return 0, 0, 0, 0
     s_V = arclength(route)
     step = np.linalg.norm(np.diff(path, axis=0), axis=1)
     keep = np.r_[0, np.flatnonzero(np.diff(np.floor(np.cumsum(step) / sample_m)) > 0) + 1]
@@ -104,7 +125,9 @@ def turns(route: np.ndarray, path: np.ndarray, sample_m: float = 0.5) -> tuple[i
             break
         best = max(best, s)
     at = s_V[corners]
-    return int((best >= at - AT_TURN_M).sum()), int((best >= at + PAST_TURN_M).sum())
+    came, took = best >= at - AT_TURN_M, best >= at + PAST_TURN_M
+    sight = np.zeros(len(corners), bool) if in_sight is None else np.asarray(in_sight, bool)
+    return int(came.sum()), int(took.sum()), int((came & sight).sum()), int((took & sight).sum())
 
 
 def time_limit_steps(ep: Episode, sim: SimConfig) -> int:
@@ -206,4 +229,5 @@ def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, e
     path = np.asarray(path)
     reached = bool(np.linalg.norm(path - ep.goal_xz, axis=1).min() <= sim.success_radius_m)
     return EpisodeResult(ep.episode_id, method, outcome, length, ep.shortest_m,
-                         float(np.linalg.norm(xz - ep.goal_xz)), steps, path, reached, *turns(ep.route, path))
+                         float(np.linalg.norm(xz - ep.goal_xz)), steps, path, reached,
+                         *turns(ep.route, path, turns_in_sight(c, ep.route, ep.goal)))
