@@ -12,7 +12,7 @@
 #                              (as right with shuffled instructions as with the true ones)
 #   model.dropout 0.1          the same: less memorisation
 #   train.decision_share 0.5   half the samples start at a decision window (straight context, a
-#                              turn ahead, the goal in view) instead of 4% of them
+#                              turn ahead, the goal in view of a context frame) instead of 4% of them
 #   model.goal_head            a head on the FiLM-modulated current frame points at the named goal:
 #                              from that frame alone only the text tells which landmark it is
 data:

@@ -234,8 +234,8 @@ class TrainConfig:
     init_from: str = ""
     text_blind: bool = False  # zero the instruction features (the text-blind control)
     # share of training samples whose start is drawn among the goal's decision windows (straight
-    # context, a turn ahead, the goal in view: data/sampling.py decision_starts) instead of
-    # uniformly; 0 = the authors' sampler. Evaluation sets are never reweighted.
+    # context, a turn ahead, the goal in view of a context frame: data/sampling.py decision_starts)
+    # instead of uniformly; 0 = the authors' sampler. Evaluation sets are never reweighted.
     decision_share: float = 0.0
     # "bf16": bfloat16 compute (model.dtype=bfloat16 follows), float32 params, optimizer state, loss
     # and metrics; "f32": float32 throughout. Setting either key sets both; contradicting them is an error.
