@@ -222,12 +222,12 @@ class UrbanNavPolicy(nn.Module):
 
     def _film_tokens(self, obs: jax.Array, text: jax.Array, train: bool) -> tuple[jax.Array, int, jax.Array]:
         cfg = self.cfg
+        proj = layers.Linear(cfg.attn_dim, dtype=self._dtype(), name="current_proj")
         if cfg.film_context:  # every frame through the current frame's projection and FiLM blocks
-            frames = layers.Linear(cfg.attn_dim, dtype=self._dtype(), name="current_proj")(obs)
-            frames = layers.FiLM(cfg.film_blocks, self._dtype(), name="film")(frames, text)
+            frames = layers.FiLM(cfg.film_blocks, self._dtype(), name="film")(proj(obs), text)
             current, earlier = frames[:, -1], frames[:, :-1]
         else:
-            current = layers.Linear(cfg.attn_dim, dtype=self._dtype(), name="current_proj")(obs[:, -1])
+            current = proj(obs[:, -1])
             if cfg.film:
                 current = layers.FiLM(cfg.film_blocks, self._dtype(), name="film")(current, text)
             earlier = obs[:, :-1]

@@ -53,16 +53,17 @@ def _windows(tr, enc, context: int, pred: int):
         instruction = tr.targets[nxt[0]].instruction
         rows.append((tr.visual[ctx], enc.text([instruction])[0], relative_to(xz[ctx], xz[i], yaw[i], scale),
                      relative_to(xz[i + 1: i + 1 + pred], xz[i], yaw[i], scale),
-                     2 if vis[-1] else 1 if vis.any() else 0, _reader_side(tr, enc, ctx, instruction)))
+                     2 if vis[-1] else 1 if vis.any() else 0,
+                     _reader_side(tr, enc, xz[ctx], yaw[ctx], tr.walk.clock + np.arange(len(xz))[ctx], instruction)))
     return rows
 
 
-def _reader_side(tr, enc, ctx: slice, instruction: str) -> float:
-    """Sign of the bearing (+1 right) where the context's noise-free landmark block matches the
-    instruction's latent best, over all its frames and bearings."""
-    xz, yaw = tr.walk.frames()
+def _reader_side(tr, enc, xz: np.ndarray, yaw: np.ndarray, clock: np.ndarray, instruction: str) -> float:
+    """Sign of the bearing (+1 right) where the noise-free landmark block of the context frames
+    (poses ``xz``, ``yaw``, city clock ``clock``) matches the instruction's latent best, over all
+    its frames and bearings."""
     k = enc.concepts.dim
-    scene = enc.visual.scene(tr.city, xz[ctx], yaw[ctx], tr.walk.clock + np.arange(len(xz))[ctx])
+    scene = enc.visual.scene(tr.city, xz, yaw, clock)
     block = scene[:, :k * len(BEARINGS) * len(RANGES)].reshape(-1, len(BEARINGS), len(RANGES), k)
     match = (block @ enc.text.latent(instruction)).sum(2)  # (context, bearings)
     return float(np.sign(BEARINGS[np.unravel_index(np.argmax(match), match.shape)[1]]))
