@@ -244,7 +244,9 @@ class TextEncoder:
         """(n, d_t) float32 features of ``texts``."""
         z = np.stack([self.latent(t) for t in texts]).astype(np.float32) if len(texts) else \
             np.zeros((0, self.concepts.dim), np.float32)
-        f = z @ self.matrix
+        # Row by row: a batched product's rounding can depend on a row's place in the batch (BLAS
+        # kernels block rows differently), and a feature must depend on its string alone.
+        f = np.stack([row @ self.matrix for row in z]) if len(z) else z @ self.matrix
         if self.noise > 0:
             for i, t in enumerate(texts):
                 g = np.random.default_rng(_seed("text", t))
