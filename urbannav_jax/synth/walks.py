@@ -173,6 +173,23 @@ def _densify(points: np.ndarray, step: float) -> np.ndarray:
     return np.stack([np.interp(grid, s, points[:, 0]), np.interp(grid, s, points[:, 1])], axis=1)
 
 
+def walking_line(points: np.ndarray) -> np.ndarray:
+    """(N, 2) the dense path a walker follows along a route polyline before it wanders: sampled
+    every DENSE_STEP metres, corners rounded by the CORNER_SIGMA Gaussian."""
+    return _smooth(_densify(points, DENSE_STEP), CORNER_SIGMA / DENSE_STEP)
+
+
+def path_geometry(path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(arclength (N,) metres, unwrapped heading (N,) radians, smoothed curvature (N,) 1/m) of a
+    dense path; a walker's speed is divided by ``1 + 0.8 curvature``."""
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s_path = np.r_[0.0, np.cumsum(seg)]
+    heading = np.unwrap(np.arctan2(np.gradient(path[:, 0]), np.gradient(path[:, 1])))
+    ds = np.maximum(np.gradient(s_path), 1e-3)  # ~DENSE_STEP; guarded against a stalled sample
+    curvature = _smooth(np.abs(np.gradient(heading)) / ds, 1.0 / DENSE_STEP)
+    return s_path, heading, curvature
+
+
 def simulate_walk(city: City, rng: np.random.Generator, duration_s: int) -> Walk:
     """One walk of ``duration_s`` seconds (P = duration_s * POSE_HZ poses)."""
     n = duration_s * POSE_HZ
@@ -180,17 +197,13 @@ def simulate_walk(city: City, rng: np.random.Generator, duration_s: int) -> Walk
     v0 = rng.uniform(1.2, 1.5)
     points, goals = _plan(city, rng, length=duration_s * 2.0 + 30.0)  # > the fastest walk's length
 
-    path = _smooth(_densify(points, DENSE_STEP), CORNER_SIGMA / DENSE_STEP)
+    path = walking_line(points)
     tangent = _unit(np.gradient(path, axis=0))
     normal = np.stack([tangent[:, 1], -tangent[:, 0]], axis=1)  # right of travel
     wander = smooth_noise(rng, len(path), 10.0 / DENSE_STEP, 0.2 * city.sidewalk / 2)
     path = path + normal * np.clip(wander, -0.4 * city.sidewalk, 0.4 * city.sidewalk)[:, None]
 
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    s_path = np.r_[0.0, np.cumsum(seg)]
-    heading = np.unwrap(np.arctan2(np.gradient(path[:, 0]), np.gradient(path[:, 1])))
-    ds = np.maximum(np.gradient(s_path), 1e-3)  # ~DENSE_STEP; guarded against a stalled sample
-    curvature = _smooth(np.abs(np.gradient(heading)) / ds, 1.0 / DENSE_STEP)  # 1/m
+    s_path, heading, curvature = path_geometry(path)
 
     # Speed: slow variation around v0, slower in turns; two fixed-point passes over s(t).
     base = v0 * (1.0 + smooth_noise(rng, n, 8.0 * POSE_HZ, 0.07))
