@@ -2,7 +2,9 @@
 features of a pose, and a random-init policy run end to end through the CLI."""
 
 import dataclasses
+import json
 import math
+from collections import deque
 
 import numpy as np
 import pytest
@@ -139,9 +141,10 @@ def test_after_the_arrival_rule_fires_the_agent_drives_on_to_the_labels_goal_fra
     driver = PolicyDriver.__new__(PolicyDriver)
     streak = iter(range(1, 100))
     driver.nav = SimpleNamespace(step=lambda **_: SimpleNamespace(
-        arrived_streak=next(streak), command=Command(1.3, 0.0), arrival_prob=0.9))
+        arrived_streak=next(streak), command=Command(1.3, 0.0), arrival_prob=0.9, waypoints=np.zeros((pred, 2))))
     driver.arrival_steps, driver.countdown = sim.arrival_steps, None
     driver.horizon = steps_after_arrival(pred, sim)  # as PolicyDriver.__init__ sets it
+    driver.context = deque(maxlen=8)
     moves = 0
     while not driver.act(None, None, None)[1]:
         moves += 1
@@ -370,6 +373,23 @@ def test_a_turn_counts_as_taken_only_along_the_routes_way():
     assert turns(np.array([[0.0, 0.0], [0.0, 30.0]]), straight_on) == (0, 0, 0, 0)  # no turn on the route
 
 
+def test_the_approach_scores_the_side_the_plan_bends_to_before_a_turn_in_sight():
+    from urbannav_jax.sim.rollout import approach_sides
+
+    route = np.array([[0.0, 0.0], [0.0, 20.0], [15.0, 20.0], [15.0, 40.0]])  # right at (0, 20), then left
+    poses = [(np.array([0.0, z]), 0.0) for z in range(0, 20)]  # walking up to the first corner, facing +z
+    right, left = np.array([[0.0, 1.0], [3.0, 4.0]]), np.array([[0.0, 1.0], [-3.0, 4.0]])
+    sight = np.array([True, False])
+    assert approach_sides(route, poses, [right] * 20, sight) == (7, 7)  # 8 to 1 m before: z = 12 .. 18
+    assert approach_sides(route, poses, [left] * 20, sight) == (7, 0)
+    assert approach_sides(route, poses, [right] * 20, np.array([False, False])) == (0, 0)
+    off = [(np.array([0.0, z]) if z < 10 else np.array([8.0, z]), 0.0) for z in range(0, 20)]
+    assert approach_sides(route, off, [right] * 20, sight) == (0, 0)  # left the route before the approach
+    # the second corner turns left: a plan bending left is right there
+    poses2 = [(np.array([x, 20.0]), np.pi / 2) for x in np.arange(0.0, 15.0)]
+    assert approach_sides(route, poses + poses2, [right] * 20 + [left] * 15, np.array([False, True])) == (7, 7)
+
+
 def test_a_turn_is_in_sight_when_the_goal_shows_on_the_approach(monkeypatch):
     from urbannav_jax.sim import rollout
 
@@ -399,3 +419,40 @@ def test_the_decisions_table_scores_the_turns():
     assert [row[keys.index("turns_taken")] for row in table.rows][0] == 50.0
     assert [row[keys.index("turns_n")] for row in table.rows] == [2.0, 0.0]
     assert np.isnan(table.rows[1][keys.index("turns_taken")])
+    rs = [dataclasses.replace(rs[0], approach_steps=8, approach_right=6), rs[1]]
+    table = decisions_table(breakdown([ep], rs), "seen")
+    assert table.rows[0][keys.index("approach_side")] == 75.0 and table.rows[0][keys.index("approach_n")] == 8.0
+    assert np.isnan(table.rows[1][keys.index("approach_side")])
+
+
+def test_recorded_states_carry_what_the_policy_saw_and_the_walkers_way(tiny_run, tmp_path):
+    from random_store import make_random_store
+
+    from urbannav_jax.data.pipeline import RecordedSamples
+    from urbannav_jax.sim import dagger
+    from urbannav_jax.training.run_files import RunDir
+
+    out, near_turns = tmp_path / "states.npz", tmp_path / "turns.npz"
+    assert dagger.main([str(tiny_run), "--episodes", "2", "--out", str(out), "--all-states"]) == 0
+    assert dagger.main([str(tiny_run), "--episodes", "2", "--out", str(near_turns)]) == 0
+    cfg = RunDir(tiny_run).config
+    store = make_random_store(tmp_path / "store", n_traj=2, frames=40, d_v=TINY.d_v, d_t=TINY.d_t, step=1.0,
+                              first_goal=0)
+    rec = RecordedSamples.open(out, store, cfg.sampler, dataclasses.asdict(TINY))
+    a = rec.arrays
+    n, t = len(rec), cfg.sampler.context
+    assert n > 0 and a["obs"].shape == (n, t, TINY.d_v) and (a["arrived"] == 0).all()
+    np.testing.assert_allclose(a["past"][:, -1], 0.0, atol=1e-6)  # the current pose is the origin
+    # the walkers' next 1 Hz position: a step ahead on the line, at most a few off it
+    step = np.linalg.norm(a["waypoints"][:, 0], axis=1)
+    assert 0.9 < np.median(step) < 1.1 and step.max() < 3.2, step
+    # the context's last feature is the current frame, what the policy saw at that step
+    assert not np.allclose(a["obs"][:, -1], a["obs"][:, 0])
+    with np.load(out) as f:
+        meta = json.loads(str(f["meta"]))
+    assert meta["context"] == t and len(meta["episodes"]) == 3 * 2
+    assert sum(r["samples"] for r in meta["episodes"]) == n
+    # by default only the states about the route's turns: a subset of the same drive's states
+    with np.load(near_turns) as f:
+        some = f["obs"]
+    assert 0 < len(some) < n and all((a["obs"] == x).all(axis=(1, 2)).any() for x in some)

@@ -237,6 +237,10 @@ class TrainConfig:
     # context, a turn ahead, the goal in view of a context frame: data/sampling.py decision_starts)
     # instead of uniformly; 0 = the authors' sampler. Evaluation sets are never reweighted.
     decision_share: float = 0.0
+    # a policy's own closed-loop states, labelled with the walkers' way (python -m urbannav_jax.sim.dagger
+    # writes the .npz): this share of the training samples is drawn from them, the rest from the store
+    dagger_samples: str = ""
+    dagger_share: float = 0.0
     # "bf16": bfloat16 compute (model.dtype=bfloat16 follows), float32 params, optimizer state, loss
     # and metrics; "f32": float32 throughout. Setting either key sets both; contradicting them is an error.
     precision: Literal["f32", "bf16"] = "f32"
@@ -639,6 +643,7 @@ VALUE_RULES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "optim.grad_clip": (_non_negative, ">= 0 (0 = off)"),
     "train.data_seed": ((lambda v: v >= -1), ">= -1 (-1 = train.seed)"),
     "train.decision_share": _UNIT_CLOSED,
+    "train.dagger_share": _UNIT_OPEN,
     "train.batch_size": _POSITIVE,
     "train.steps": (_non_negative, ">= 0 (0 = derive from train.epochs)"),
     "train.epochs": _POSITIVE,
@@ -790,6 +795,10 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
     if dist.num_processes and dist.process_id >= dist.num_processes:
         fail("dist.process_id", f"dist.process_id={dist.process_id}: expected < dist.num_processes="
              f"{dist.num_processes}")
+    if (t.dagger_share > 0) != bool(t.dagger_samples.strip()):
+        key = "train.dagger_share" if t.dagger_share > 0 else "train.dagger_samples"
+        fail(key, f"train.dagger_share={t.dagger_share} with train.dagger_samples={t.dagger_samples!r}: expected "
+             "both set (a share > 0 and the .npz of python -m urbannav_jax.sim.dagger) or neither")
     for key, names in (("train.controls", t.controls), ("eval.baselines", e.baselines)):
         if len(set(names)) != len(names):
             fail(key, f"{key}={list(names)!r}: a name is given twice")

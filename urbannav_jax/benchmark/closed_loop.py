@@ -33,17 +33,19 @@ ORACLE = "oracle"
 def _key(plan: Plan, episodes: int, params_sha256: str | None) -> dict[str, Any]:
     from urbannav_jax.sim.agents import SimConfig
 
-    # "scored": what a cached result holds; results cached before the route turns were scored are driven again
+    # "scored": what a cached result holds; results cached before the route turns and the approach
+    # decisions were scored are driven again
     return {"episodes_per_condition": episodes, "seed": SEED, "params_sha256": params_sha256,
             "sim": dataclasses.asdict(SimConfig()), "synth": config_lib.to_dict(plan.base)["synth"],
-            "scored": "turns"}
+            "scored": "turns+approach"}
 
 
 def _to_json(results) -> list[dict]:
     return [{"episode_id": r.episode_id, "method": r.method, "outcome": r.outcome, "path_m": r.path_m,
              "shortest_m": r.shortest_m, "final_distance_m": r.final_distance_m, "steps": r.steps,
              "reached": r.reached, "turns_reached": r.turns_reached, "turns_taken": r.turns_taken,
-             "sighted_turns_reached": r.sighted_turns_reached, "sighted_turns_taken": r.sighted_turns_taken}
+             "sighted_turns_reached": r.sighted_turns_reached, "sighted_turns_taken": r.sighted_turns_taken,
+             "approach_steps": r.approach_steps, "approach_right": r.approach_right}
             for r in results]
 
 

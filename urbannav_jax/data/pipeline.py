@@ -115,6 +115,85 @@ class SampleGoal(grain.transforms.RandomMap):
         return sample
 
 
+class RecordedSamples(grain.sources.RandomAccessDataSource):
+    """Whole samples recorded elsewhere (a policy's own closed-loop states, ``sim.dagger``), held
+    in memory: element i = row i as a sample dict with ``index = RECORDED_INDEX``.
+
+    ``open`` checks the file against the training config before any work starts: every field of
+    ``batch.SAMPLE_FIELDS`` with the store's widths and the sampler's context and horizon, and, for
+    the embedded benchmark, the synth config its cities and encoders came from."""
+
+    def __init__(self, path: Path, arrays: dict[str, np.ndarray]):
+        self.path, self.arrays = path, arrays
+
+    @staticmethod
+    def open(path: str | os.PathLike, store: FeatureStore, cfg: SamplerConfig, synth: dict | None) -> RecordedSamples:
+        path = Path(path)
+        where = f"train.dagger_samples={path}"
+        if not path.is_file():
+            raise StoreError(f"{where}: no such file; expected the .npz of python -m urbannav_jax.sim.dagger")
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                arrays = {k: f[k] for k in f.files}
+        except (OSError, ValueError, zipfile.BadZipFile) as e:
+            raise StoreError(f"{where}: not a readable .npz ({e})") from e
+        try:
+            meta = json.loads(str(arrays.pop("meta")))
+        except (KeyError, json.JSONDecodeError) as e:
+            raise StoreError(f"{where}: field 'meta': expected the recorder's JSON metadata") from e
+        if synth is not None:
+            ours = json.loads(json.dumps({k: synth[k] for k in RECORDED_SYNTH_KEYS}))
+            theirs = meta.get("synth") or {}
+            differ = [k for k in RECORDED_SYNTH_KEYS if theirs.get(k) != ours[k]]
+            if differ:
+                raise StoreError(f"{path}: field 'meta.synth': recorded in other cities or with other encoders "
+                                 f"({', '.join(f'{k}={theirs.get(k)!r}' for k in differ)}); expected this "
+                                 f"config's {', '.join(f'synth.{k}={ours[k]!r}' for k in differ)}")
+        t, h, d_v, d_t = cfg.context, cfg.pred, store.d_v, store.d_t
+        n = len(arrays["obs"]) if "obs" in arrays else 0
+        want = {"obs": (n, t, d_v), "future": (n, h, d_v), "text": (n, d_t), "past": (n, t, 2),
+                "waypoints": (n, h, 2), "arrived": (n,), "goal": (n, 2), "step_scale": (n,)}
+        for key, shape in want.items():
+            got = arrays.get(key)
+            if got is None or got.shape != shape or not np.issubdtype(got.dtype, np.floating):
+                raise StoreError(f"{path}: field {key!r}: expected float {shape} (context {t}, pred {h}, "
+                                 f"d_v {d_v}, d_t {d_t}), got {None if got is None else (got.dtype.name, got.shape)}")
+            if not np.isfinite(got).all():
+                raise StoreError(f"{path}: field {key!r}: expected finite values")
+        if n == 0:
+            raise StoreError(f"{path}: field 'obs': expected at least one sample, got none")
+        half = ("obs", "future", "text")  # the store's dtypes, so a batch's dtypes never depend on the mix
+        return RecordedSamples(path, {k: arrays[k].astype(np.float16 if k in half else np.float32) for k in want})
+
+    def __len__(self) -> int:
+        return int(self.arrays["obs"].shape[0])
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        return {**{k: v[i] for k, v in self.arrays.items()}, "index": np.int64(RECORDED_INDEX)}
+
+    def __repr__(self) -> str:
+        return f"RecordedSamples({str(self.path)!r}, samples={len(self)})"
+
+
+RECORDED_INDEX = -2  # Batch.index of a recorded sample (-1 is padding)
+# The synth keys the recorded samples' cities, features and noise depend on (not the walk counts).
+RECORDED_SYNTH_KEYS = ("seed", "train_cities", "d_v", "d_t", "city_blocks", "landmark_spacing",
+                       "pedestrians_per_block", "feature_noise", "text_noise")
+
+
+class NoisyPast(grain.transforms.RandomMap):
+    """The sampler's input noise on a recorded sample's past poses, as ``build_sample`` adds it."""
+
+    def __init__(self, cfg: SamplerConfig):
+        self.noise = float(cfg.input_noise)
+
+    def random_map(self, sample: dict[str, np.ndarray], rng: np.random.Generator) -> dict[str, np.ndarray]:
+        if self.noise > 0:
+            sample = {**sample, "past": (sample["past"] + rng.normal(0.0, self.noise, sample["past"].shape))
+                      .astype(np.float32)}
+        return sample
+
+
 # One prefetch thread: it overlaps sampling with the train step, while more threads only fight
 # over the GIL (measured on 2 cores: 16 threads 3.2k samples/s, 1 thread 5.4k).
 DEFAULT_READ_OPTIONS = grain.ReadOptions(num_threads=1, prefetch_buffer_size=4)
@@ -152,7 +231,8 @@ def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int,
                   trajectories: np.ndarray | None = None, process_index: int = 0, process_count: int = 1,
                   num_workers: int = 0, read_options: grain.ReadOptions | None = None,
                   with_image: bool = False, frames: FrameSource | None = None,
-                  decision_share: float = 0.0) -> grain.IterDataset:
+                  decision_share: float = 0.0, recorded: RecordedSamples | None = None,
+                  recorded_share: float = 0.0) -> grain.IterDataset:
     """Endless training batches: ``Batch`` of numpy arrays with ``batch_size`` rows (this
     process's part of the global batch ``batch_size * process_count``).
 
@@ -163,7 +243,10 @@ def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int,
     ``num_workers > 0`` adds Grain multiprocessing prefetch (same batches; the iterator state stays
     checkpointable); ``read_options`` default: ``DEFAULT_READ_OPTIONS``. ``with_image`` fills
     ``Batch.image`` from ``frames`` (default: ``data.frames=auto`` for this store).
-    ``decision_share``: see ``SampleGoal`` (``train.decision_share``).
+    ``decision_share``: see ``SampleGoal`` (``train.decision_share``). ``recorded``: this share
+    of the samples (``train.dagger_share``) comes from these, shuffled and repeated on their own,
+    mixed in before batching (``grain.MapDataset.mix``), so the stream is as deterministic and
+    resumable as without them.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -184,8 +267,16 @@ def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int,
     ds = (ds.shuffle(seed=seed)
           .repeat(None)
           .random_map(SampleGoal(store, sampler_cfg, _image_source(store, with_image, frames),
-                                 decisions, decision_share), seed=sample_seed)
-          .batch(batch_size, drop_remainder=True, batch_fn=_collate))
+                                 decisions, decision_share), seed=sample_seed))
+    if recorded is not None and recorded_share > 0:
+        if with_image:
+            raise ValueError(f"{recorded.path}: recorded samples hold features only; a policy that reads "
+                             "pixels cannot train on them")
+        extra_seed = int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])
+        extra = (grain.MapDataset.source(recorded).shuffle(seed=extra_seed).repeat(None)
+                 .random_map(NoisyPast(sampler_cfg), seed=extra_seed))
+        ds = grain.MapDataset.mix([ds, extra], [1.0 - recorded_share, recorded_share])
+    ds = ds.batch(batch_size, drop_remainder=True, batch_fn=_collate)
     if process_count > 1:  # lazy: a process samples only its own rows
         ds = ds[process_index::process_count]
     it = ds.to_iter_dataset(read_options or DEFAULT_READ_OPTIONS)

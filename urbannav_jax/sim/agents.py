@@ -12,6 +12,7 @@ clipped to the walkers' speed (``max_v``).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 from dataclasses import dataclass
@@ -134,6 +135,8 @@ def steps_after_arrival(pred: int, sim: SimConfig) -> int:
 class PolicyDriver:
     """One method's driver for one episode: a fresh Navigator, the instruction's text feature."""
 
+    plan: np.ndarray | None = None  # the path chosen at the last step ((P, 2) step units, egocentric)
+
     def __init__(self, policy: RunPolicy, sim: SimConfig, text_feature: np.ndarray, image_size: int | None,
                  drive_on: int | None = None):
         # The Navigator itself never stops (arrival_steps out of reach); act() applies its rule.
@@ -148,12 +151,15 @@ class PolicyDriver:
         self.text = text_feature
         self.nav.set_goal(text_feature)
         self.image_size = image_size
+        # the features of the context the policy saw at the last step (recorded by sim.dagger)
+        self.context: collections.deque = collections.deque(maxlen=policy.cfg.sampler.context)
 
     def warm_up(self, features: list[np.ndarray], odometry: list, pixels: list) -> None:
         """Fill the Navigator's context with the walk that led to the start (as every training
         window has 8 walking frames), then start the arrival state over (``set_goal``)."""
         for f, o, p in zip(features, odometry, pixels):
             self.nav.step(feature=f, odometry=o, pixels=p)
+            self.context.append(f)
         self.nav.set_goal(self.text)
 
     def act(self, feature: np.ndarray, odometry, pixels: np.ndarray | None):
@@ -163,6 +169,8 @@ class PolicyDriver:
         if self.countdown is not None and self.countdown <= 0:
             return Command(0.0, 0.0), True, float("nan")
         step = self.nav.step(feature=feature, odometry=odometry, pixels=pixels)
+        self.context.append(feature)
+        self.plan = step.waypoints
         if self.countdown is None and step.arrived_streak >= self.arrival_steps:
             self.countdown = self.horizon
         if self.countdown is not None:

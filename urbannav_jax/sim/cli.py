@@ -104,13 +104,13 @@ def episodes_csv(eps: list, results: list[EpisodeResult]) -> str:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["episode", "method", "split", "condition", "decisions", "outcome", "spl", "path_m",
                 "shortest_m", "final_distance_m", "reached", "turns_reached", "turns_taken", "sighted_turns_reached",
-                "sighted_turns_taken", "steps", "instruction"])
+                "sighted_turns_taken", "approach_steps", "approach_right", "steps", "instruction"])
     for r in results:
         e = by_id[r.episode_id]
         w.writerow([r.episode_id, r.method, e.split, e.condition, e.decisions, r.outcome, f"{r.spl:.4f}",
                     f"{r.path_m:.2f}", f"{r.shortest_m:.2f}", f"{r.final_distance_m:.2f}", int(r.reached),
-                    r.turns_reached, r.turns_taken, r.sighted_turns_reached, r.sighted_turns_taken, r.steps,
-                    e.instruction])
+                    r.turns_reached, r.turns_taken, r.sighted_turns_reached, r.sighted_turns_taken,
+                    r.approach_steps, r.approach_right, r.steps, e.instruction])
     return buf.getvalue()
 
 

@@ -17,6 +17,7 @@ the way, and only the in-sight turns (``sighted_*``) can reward reading the inst
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,6 +58,10 @@ class EpisodeResult:
     turns_taken: int = 0  # ... and followed
     sighted_turns_reached: int = 0  # the same over the turns in sight of the goal
     sighted_turns_taken: int = 0
+    # the policy's decisions on the approach to the turns in sight (``approach_sides``), and those
+    # whose predicted path bends to the turn's side
+    approach_steps: int = 0
+    approach_right: int = 0
 
     @property
     def success(self) -> bool:
@@ -81,6 +86,10 @@ ON_ROUTE_M = 3.0  # farther from the route than this, the agent has left it (a s
 AT_TURN_M = 3.0  # this close before the corner (along the route), the agent has come to the turn
 PAST_TURN_M = 2.0  # this far along the outgoing street, it has taken it: straight on never gets there
 LAST_LEG_M = 6.0  # a turn this close to the route's end is not scored: the stop there is (success radius)
+# The approach to a turn, metres before its corner along the route: where the walkers' decision
+# windows lie (the path bends within the horizon). Closer, an agent that went straight on still
+# projects onto the corner.
+APPROACH_M = (8.0, 1.0)
 
 
 def turn_vertices(route: np.ndarray) -> np.ndarray:
@@ -128,6 +137,36 @@ def turns(route: np.ndarray, path: np.ndarray, in_sight: np.ndarray | None = Non
     came, took = best >= at - AT_TURN_M, best >= at + PAST_TURN_M
     sight = np.zeros(len(corners), bool) if in_sight is None else np.asarray(in_sight, bool)
     return int(came.sum()), int(took.sum()), int((came & sight).sum()), int((took & sight).sum())
+
+
+def approach_sides(route: np.ndarray, poses: list[tuple[np.ndarray, float]], plans: list[np.ndarray],
+                   in_sight: np.ndarray) -> tuple[int, int]:
+    """(decisions on the approach to the turns in sight, those whose plan bends the turn's way).
+
+    ``poses`` (xz, psi) and ``plans`` ((P, 2) egocentric waypoints, x to the right) of every policy
+    decision, in order, followed until the agent first leaves the route. A decision counts when
+    the agent is ``APPROACH_M`` before an in-sight corner; its plan bends the turn's way when its
+    last waypoint lies on that side. This reads the instruction where it decides the path, from
+    the agent's own states, whether or not the controller then makes the turn."""
+    corners = turn_vertices(route)[np.asarray(in_sight, bool)] if len(in_sight) else np.zeros(0, np.int64)
+    if not len(corners):
+        return 0, 0
+    s_V = arclength(route)
+    a, b = route[corners] - route[corners - 1], route[corners + 1] - route[corners]
+    right = b[:, 0] * a[:, 1] - b[:, 1] * a[:, 0] > 0  # the outgoing street lies to the right of travel
+    far, near = APPROACH_M
+    steps = hits = 0
+    s = 0.0
+    for (xz, _), plan in zip(poses, plans, strict=True):
+        s = float(project_onto(route, s_V, np.asarray(xz)[None], np.array([s]))[0])
+        if np.linalg.norm(points_at(route, s_V, np.array([s]))[0][0] - xz) > ON_ROUTE_M:
+            break
+        d = s_V[corners] - s
+        here = (d > near) & (d <= far)
+        lateral = float(np.asarray(plan)[-1, 0])
+        steps += int(here.sum())
+        hits += int((here & np.where(right, lateral > 0, lateral < 0)).sum())
+    return steps, hits
 
 
 def time_limit_steps(ep: Episode, sim: SimConfig) -> int:
@@ -178,9 +217,10 @@ def _pedestrian_collision(c, xz: np.ndarray, psi: float, command: Command, clock
 
 
 def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, enc: Encoders, synth_cfg,
-                sim: SimConfig, seed: int) -> EpisodeResult:
+                sim: SimConfig, seed: int, on_step: Callable | None = None) -> EpisodeResult:
     """Drive ``driver`` through ``ep``; observation noise from ``(seed, episode id)``, so every
-    method sees the same noise sequence at the same step."""
+    method sees the same noise sequence at the same step. ``on_step(xz, psi, clock, driver)`` is
+    called after each policy decision that does not stop (``sim.dagger`` records the states)."""
     c = city(synth_cfg, ep.split, ep.city_index)
     rng = np.random.default_rng(np.random.SeedSequence([seed, *map(ord, ep.episode_id)]))
     noise = feature_noise(synth_cfg.feature_noise, ep, sim)
@@ -192,6 +232,7 @@ def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, e
     if isinstance(driver, PolicyDriver):
         _warm_up(driver, c, ep, enc, rng, noise, sim)
     steps = 0
+    poses, plans = [], []  # the policy's decisions, for approach_sides
     while steps < limit:
         steps += 1
         clock = ep.clock + t
@@ -201,6 +242,11 @@ def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, e
             feat = world.observe(enc, c, xz, psi, clock, rng, noise)
             px = None if driver.image_size is None else render_pixels(c, xz, psi, clock, driver.image_size)
             command, stopped, _ = driver.act(feat, world.to_pose2d(xz, psi), px)
+            if driver.plan is not None and not stopped:
+                poses.append((xz.copy(), psi))
+                plans.append(driver.plan)
+            if on_step is not None and not stopped:
+                on_step(xz, psi, clock, driver)
         if stopped:
             outcome = "success" if at_goal(c, ep, xz, psi, sim) else "wrong_stop"
             break
@@ -228,6 +274,7 @@ def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, e
             break
     path = np.asarray(path)
     reached = bool(np.linalg.norm(path - ep.goal_xz, axis=1).min() <= sim.success_radius_m)
+    sight = turns_in_sight(c, ep.route, ep.goal)
     return EpisodeResult(ep.episode_id, method, outcome, length, ep.shortest_m,
                          float(np.linalg.norm(xz - ep.goal_xz)), steps, path, reached,
-                         *turns(ep.route, path, turns_in_sight(c, ep.route, ep.goal)))
+                         *turns(ep.route, path, sight), *approach_sides(ep.route, poses, plans, sight))

@@ -25,11 +25,14 @@ class Score:
     turns_reached: int = 0
     sighted_turns: float = float("nan")  # the same over the turns in sight of the goal
     sighted_turns_reached: int = 0
+    approach_side: float = float("nan")  # share of the approach decisions planned the turn's way
+    approach_steps: int = 0
 
     def to_json(self) -> dict:
         return {"episodes": self.episodes, "success": self.success, "spl": self.spl, "collision": self.collision,
                 "reached": self.reached, "turns": self.turns, "turns_reached": self.turns_reached,
-                "sighted_turns": self.sighted_turns, "sighted_turns_reached": self.sighted_turns_reached}
+                "sighted_turns": self.sighted_turns, "sighted_turns_reached": self.sighted_turns_reached,
+                "approach_side": self.approach_side, "approach_steps": self.approach_steps}
 
 
 def _share(results: Sequence[EpisodeResult], prefix: str) -> tuple[float, int]:
@@ -37,12 +40,17 @@ def _share(results: Sequence[EpisodeResult], prefix: str) -> tuple[float, int]:
     return (sum(getattr(r, f"{prefix}turns_taken") for r in results) / came if came else float("nan")), came
 
 
+def _approach(results: Sequence[EpisodeResult]) -> tuple[float, int]:
+    n = sum(r.approach_steps for r in results)
+    return (sum(r.approach_right for r in results) / n if n else float("nan")), n
+
+
 def score(results: Sequence[EpisodeResult]) -> Score:
     if not results:
         return Score(0, float("nan"), float("nan"), float("nan"), float("nan"))
     return Score(len(results), *(float(np.mean([getattr(r, k) for r in results]))
                                  for k in ("success", "spl", "collision", "reached")),
-                 *_share(results, ""), *_share(results, "sighted_"))
+                 *_share(results, ""), *_share(results, "sighted_"), *_approach(results))
 
 
 def breakdown(episodes: Sequence[Episode], results: Sequence[EpisodeResult]) -> dict:
@@ -96,7 +104,8 @@ def decisions_table(bd: dict, split: str) -> Table:
         cols += [Column(f"d{b}_sr", "SR", f"{b} decisions"), Column(f"d{b}_spl", "SPL", f"{b} decisions"),
                  Column(f"d{b}_reach", "Reach", f"{b} decisions"), Column(f"d{b}_n", "n", f"{b} decisions")]
     cols += [Column("turns_taken", "taken", "turns"), Column("turns_n", "n", "turns"),
-             Column("sighted_taken", "taken", "turns in sight"), Column("sighted_n", "n", "turns in sight")]
+             Column("sighted_taken", "taken", "turns in sight"), Column("sighted_n", "n", "turns in sight"),
+             Column("approach_side", "side", "approach"), Column("approach_n", "n", "approach")]
     rows = []
     for m in bd:
         cells: list = [m]
@@ -105,14 +114,17 @@ def decisions_table(bd: dict, split: str) -> Table:
             cells += [float("nan")] * 4 if s is None else [_pct(s.success), _pct(s.spl), _pct(s.reached),
                                                            float(s.episodes)]
         s = bd[m].get(split, {}).get("all", {}).get("all")
-        cells += [float("nan")] * 4 if s is None else [_pct(s.turns), float(s.turns_reached),
-                                                       _pct(s.sighted_turns), float(s.sighted_turns_reached)]
+        cells += [float("nan")] * 6 if s is None else [_pct(s.turns), float(s.turns_reached),
+                                                       _pct(s.sighted_turns), float(s.sighted_turns_reached),
+                                                       _pct(s.approach_side), float(s.approach_steps)]
         rows.append(tuple(cells))
     return Table(tuple(cols), tuple(rows), caption=f"Closed loop, {split} cities, all conditions, by the "
                  "number of intersection decisions on the route: SR, SPL and Reach (came within the success "
                  "radius of the landmark, stopped there or not) in percent, n episodes; turns: of the corners "
                  "where the route turns that the agent came to on the route, the percent it turned the route's "
-                 "way, and their number; the same over the turns in sight (the goal visible on the approach)")
+                 "way, and their number; the same over the turns in sight (the goal visible on the approach); "
+                 "approach: of the policy's decisions 8 to 1 m before a turn in sight, the percent whose "
+                 "planned path bends the turn's way, and their number")
 
 
 def to_json(bd: dict) -> dict:

@@ -160,6 +160,7 @@ class Datasets:
     train_trajectories: np.ndarray
     val_trajectories: np.ndarray
     eval_stores: scoring.EvalStores
+    recorded: pipeline.RecordedSamples | None = None  # train.dagger_samples
 
 
 def open_datasets(cfg: Config) -> Datasets:
@@ -170,7 +171,17 @@ def open_datasets(cfg: Config) -> Datasets:
         train, val_fraction=cfg.data.val_fraction, seed=cfg.data.val_seed,
         max_train_trajectories=cfg.data.max_train_trajectories,
     )
-    return Datasets(train, train_traj, val_traj, scoring.open_eval_stores(cfg))
+    recorded = None
+    if cfg.train.dagger_samples:
+        synth = dataclasses.asdict(cfg.synth) if cfg.data.dataset == "urbannav_synth" else None
+        recorded = pipeline.RecordedSamples.open(cfg.train.dagger_samples, train, cfg.sampler, synth)
+    return Datasets(train, train_traj, val_traj, scoring.open_eval_stores(cfg), recorded)
+
+
+def sampling_kwargs(cfg: Config, data: Datasets) -> dict:
+    """``train_dataset``'s arguments that reweight or extend the training samples."""
+    return {"decision_share": cfg.train.decision_share, "recorded": data.recorded,
+            "recorded_share": cfg.train.dagger_share}
 
 
 def data_seed(cfg: Config) -> int:
@@ -292,8 +303,7 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
         data.train, cfg.sampler, seed=data_seed(cfg), batch_size=local_batch,
         trajectories=data.train_trajectories,
         process_index=jax.process_index(), process_count=jax.process_count(),
-        num_workers=cfg.data.num_workers, **scoring.pixel_kwargs(cfg, data.train),
-        decision_share=cfg.train.decision_share,
+        num_workers=cfg.data.num_workers, **scoring.pixel_kwargs(cfg, data.train), **sampling_kwargs(cfg, data),
     )
     num_goals = pipeline.num_usable_goals(data.train, cfg.sampler, data.train_trajectories)
     steps = total_steps(cfg, num_goals)

@@ -285,7 +285,7 @@ def train_members(base: config_lib.Config, members: list[Member], data, *, progr
         data.train, cfg.sampler, seed=loop.data_seed(cfg), batch_size=local_batch,
         trajectories=data.train_trajectories, process_index=jax.process_index(),
         process_count=jax.process_count(), num_workers=cfg.data.num_workers,
-        **scoring.pixel_kwargs(cfg, data.train), decision_share=cfg.train.decision_share,
+        **scoring.pixel_kwargs(cfg, data.train), **loop.sampling_kwargs(cfg, data),
     )
     num_goals = pipeline.num_usable_goals(data.train, cfg.sampler, data.train_trajectories)
     steps = loop.total_steps(cfg, num_goals)
