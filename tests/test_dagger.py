@@ -113,7 +113,9 @@ def test_samples_from_other_cities_or_a_missing_file_are_refused(store, tmp_path
 
 
 @pytest.mark.parametrize("overrides", [["train.dagger_share=0.25"], ["train.dagger_samples=s.npz"],
-                                       ["train.dagger_samples=s.npz", "train.dagger_share=1.0"]])
+                                       ["train.dagger_samples=s.npz", "train.dagger_share=1.0"],
+                                       ["train.dagger_samples=s.npz", "train.dagger_share=0.2",
+                                        "model.fusion=film_image"]])
 def test_the_share_and_the_file_come_together(overrides):
     with pytest.raises(ConfigError, match="train.dagger_s"):
         load_config(None, overrides)

@@ -377,16 +377,16 @@ def test_the_approach_scores_the_side_the_plan_bends_to_before_a_turn_in_sight()
     from urbannav_jax.sim.rollout import approach_sides
 
     route = np.array([[0.0, 0.0], [0.0, 20.0], [15.0, 20.0], [15.0, 40.0]])  # right at (0, 20), then left
-    poses = [(np.array([0.0, z]), 0.0) for z in range(0, 20)]  # walking up to the first corner, facing +z
+    poses = [np.array([0.0, z]) for z in range(0, 20)]  # walking up to the first corner
     right, left = np.array([[0.0, 1.0], [3.0, 4.0]]), np.array([[0.0, 1.0], [-3.0, 4.0]])
     sight = np.array([True, False])
     assert approach_sides(route, poses, [right] * 20, sight) == (7, 7)  # 8 to 1 m before: z = 12 .. 18
     assert approach_sides(route, poses, [left] * 20, sight) == (7, 0)
     assert approach_sides(route, poses, [right] * 20, np.array([False, False])) == (0, 0)
-    off = [(np.array([0.0, z]) if z < 10 else np.array([8.0, z]), 0.0) for z in range(0, 20)]
+    off = [np.array([0.0, z]) if z < 10 else np.array([8.0, z]) for z in range(0, 20)]
     assert approach_sides(route, off, [right] * 20, sight) == (0, 0)  # left the route before the approach
     # the second corner turns left: a plan bending left is right there
-    poses2 = [(np.array([x, 20.0]), np.pi / 2) for x in np.arange(0.0, 15.0)]
+    poses2 = [np.array([x, 20.0]) for x in np.arange(0.0, 15.0)]
     assert approach_sides(route, poses + poses2, [right] * 20 + [left] * 15, np.array([False, True])) == (7, 7)
 
 

@@ -799,6 +799,9 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
         key = "train.dagger_share" if t.dagger_share > 0 else "train.dagger_samples"
         fail(key, f"train.dagger_share={t.dagger_share} with train.dagger_samples={t.dagger_samples!r}: expected "
              "both set (a share > 0 and the .npz of python -m urbannav_jax.sim.dagger) or neither")
+    if t.dagger_samples.strip() and m.fusion == "film_image" and m.policy == "urbannav":
+        fail("train.dagger_samples", "train.dagger_samples holds features only, and model.fusion='film_image' reads "
+             "the current frame's pixels; expected a feature fusion or no recorded samples")
     for key, names in (("train.controls", t.controls), ("eval.baselines", e.baselines)):
         if len(set(names)) != len(names):
             fail(key, f"{key}={list(names)!r}: a name is given twice")

@@ -115,6 +115,12 @@ class SampleGoal(grain.transforms.RandomMap):
         return sample
 
 
+RECORDED_INDEX = -2  # Batch.index of a recorded sample (-1 is padding)
+# The synth keys the recorded samples' cities, features and noise depend on (not the walk counts).
+RECORDED_SYNTH_KEYS = ("seed", "train_cities", "d_v", "d_t", "city_blocks", "landmark_spacing",
+                       "pedestrians_per_block", "feature_noise", "text_noise")
+
+
 class RecordedSamples(grain.sources.RandomAccessDataSource):
     """Whole samples recorded elsewhere (a policy's own closed-loop states, ``sim.dagger``), held
     in memory: element i = row i as a sample dict with ``index = RECORDED_INDEX``.
@@ -173,12 +179,6 @@ class RecordedSamples(grain.sources.RandomAccessDataSource):
 
     def __repr__(self) -> str:
         return f"RecordedSamples({str(self.path)!r}, samples={len(self)})"
-
-
-RECORDED_INDEX = -2  # Batch.index of a recorded sample (-1 is padding)
-# The synth keys the recorded samples' cities, features and noise depend on (not the walk counts).
-RECORDED_SYNTH_KEYS = ("seed", "train_cities", "d_v", "d_t", "city_blocks", "landmark_spacing",
-                       "pedestrians_per_block", "feature_noise", "text_noise")
 
 
 class NoisyPast(grain.transforms.RandomMap):

@@ -139,11 +139,11 @@ def turns(route: np.ndarray, path: np.ndarray, in_sight: np.ndarray | None = Non
     return int(came.sum()), int(took.sum()), int((came & sight).sum()), int((took & sight).sum())
 
 
-def approach_sides(route: np.ndarray, poses: list[tuple[np.ndarray, float]], plans: list[np.ndarray],
+def approach_sides(route: np.ndarray, positions: list[np.ndarray], plans: list[np.ndarray],
                    in_sight: np.ndarray) -> tuple[int, int]:
     """(decisions on the approach to the turns in sight, those whose plan bends the turn's way).
 
-    ``poses`` (xz, psi) and ``plans`` ((P, 2) egocentric waypoints, x to the right) of every policy
+    ``positions`` (xz) and ``plans`` ((P, 2) egocentric waypoints, x to the right) of every policy
     decision, in order, followed until the agent first leaves the route. A decision counts when
     the agent is ``APPROACH_M`` before an in-sight corner; its plan bends the turn's way when its
     last waypoint lies on that side. This reads the instruction where it decides the path, from
@@ -157,7 +157,7 @@ def approach_sides(route: np.ndarray, poses: list[tuple[np.ndarray, float]], pla
     far, near = APPROACH_M
     steps = hits = 0
     s = 0.0
-    for (xz, _), plan in zip(poses, plans, strict=True):
+    for xz, plan in zip(positions, plans, strict=True):
         s = float(project_onto(route, s_V, np.asarray(xz)[None], np.array([s]))[0])
         if np.linalg.norm(points_at(route, s_V, np.array([s]))[0][0] - xz) > ON_ROUTE_M:
             break
@@ -232,7 +232,7 @@ def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, e
     if isinstance(driver, PolicyDriver):
         _warm_up(driver, c, ep, enc, rng, noise, sim)
     steps = 0
-    poses, plans = [], []  # the policy's decisions, for approach_sides
+    positions, plans = [], []  # the policy's decisions, for approach_sides
     while steps < limit:
         steps += 1
         clock = ep.clock + t
@@ -243,7 +243,7 @@ def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, e
             px = None if driver.image_size is None else render_pixels(c, xz, psi, clock, driver.image_size)
             command, stopped, _ = driver.act(feat, world.to_pose2d(xz, psi), px)
             if driver.plan is not None and not stopped:
-                poses.append((xz.copy(), psi))
+                positions.append(xz.copy())
                 plans.append(driver.plan)
             if on_step is not None and not stopped:
                 on_step(xz, psi, clock, driver)
@@ -277,4 +277,4 @@ def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, e
     sight = turns_in_sight(c, ep.route, ep.goal)
     return EpisodeResult(ep.episode_id, method, outcome, length, ep.shortest_m,
                          float(np.linalg.norm(xz - ep.goal_xz)), steps, path, reached,
-                         *turns(ep.route, path, sight), *approach_sides(ep.route, poses, plans, sight))
+                         *turns(ep.route, path, sight), *approach_sides(ep.route, positions, plans, sight))

@@ -181,13 +181,18 @@ def walking_line(points: np.ndarray) -> np.ndarray:
 
 def path_geometry(path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(arclength (N,) metres, unwrapped heading (N,) radians, smoothed curvature (N,) 1/m) of a
-    dense path; a walker's speed is divided by ``1 + 0.8 curvature``."""
+    dense path."""
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
     s_path = np.r_[0.0, np.cumsum(seg)]
     heading = np.unwrap(np.arctan2(np.gradient(path[:, 0]), np.gradient(path[:, 1])))
     ds = np.maximum(np.gradient(s_path), 1e-3)  # ~DENSE_STEP; guarded against a stalled sample
     curvature = _smooth(np.abs(np.gradient(heading)) / ds, 1.0 / DENSE_STEP)
     return s_path, heading, curvature
+
+
+def turn_pace(curvature: np.ndarray) -> np.ndarray:
+    """The factor on a walker's speed at each curvature (1/m): slower in the turns."""
+    return 1.0 / (1.0 + 0.8 * curvature)
 
 
 def simulate_walk(city: City, rng: np.random.Generator, duration_s: int) -> Walk:
@@ -209,7 +214,7 @@ def simulate_walk(city: City, rng: np.random.Generator, duration_s: int) -> Walk
     base = v0 * (1.0 + smooth_noise(rng, n, 8.0 * POSE_HZ, 0.07))
     s = np.r_[0.0, np.cumsum(base[:-1] * dt)]
     for _ in range(2):
-        v = base / (1.0 + 0.8 * np.interp(s, s_path, curvature))
+        v = base * turn_pace(np.interp(s, s_path, curvature))
         s = np.r_[0.0, np.cumsum(v[:-1] * dt)]
     if s[-1] > s_path[-1]:
         raise RuntimeError(f"{city.name}: planned route ({s_path[-1]:.0f} m) shorter than the walk")
