@@ -70,7 +70,7 @@ class WalkerWay:
     def of(route: np.ndarray) -> WalkerWay:
         path = walks.walking_line(route)
         s, heading, curvature = walks.path_geometry(path)
-        return WalkerWay(path, s, heading, walks.turn_pace(curvature))
+        return WalkerWay(path, s, heading, 1.0 / walks.turn_slowdown(curvature))
 
     def ahead(self, s0: float, steps: int, step_m: float) -> np.ndarray:
         """(steps,) arc lengths of the next 1 Hz positions from ``s0`` at the walkers' pace."""

@@ -190,9 +190,9 @@ def path_geometry(path: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return s_path, heading, curvature
 
 
-def turn_pace(curvature: np.ndarray) -> np.ndarray:
-    """The factor on a walker's speed at each curvature (1/m): slower in the turns."""
-    return 1.0 / (1.0 + 0.8 * curvature)
+def turn_slowdown(curvature: np.ndarray) -> np.ndarray:
+    """What a walker's speed is divided by at each curvature (1/m): slower in the turns."""
+    return 1.0 + 0.8 * curvature
 
 
 def simulate_walk(city: City, rng: np.random.Generator, duration_s: int) -> Walk:
@@ -214,7 +214,7 @@ def simulate_walk(city: City, rng: np.random.Generator, duration_s: int) -> Walk
     base = v0 * (1.0 + smooth_noise(rng, n, 8.0 * POSE_HZ, 0.07))
     s = np.r_[0.0, np.cumsum(base[:-1] * dt)]
     for _ in range(2):
-        v = base * turn_pace(np.interp(s, s_path, curvature))
+        v = base / turn_slowdown(np.interp(s, s_path, curvature))
         s = np.r_[0.0, np.cumsum(v[:-1] * dt)]
     if s[-1] > s_path[-1]:
         raise RuntimeError(f"{city.name}: planned route ({s_path[-1]:.0f} m) shorter than the walk")
