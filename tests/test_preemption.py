@@ -68,13 +68,15 @@ def test_notice_sets_a_flag_and_restores_the_previous_handlers():
 
 
 def test_first_ctrl_c_asks_for_a_checkpoint_the_second_interrupts():
+    # what SIGINT did before: Python's default, or ignored when pytest was started in the background
+    before = signal.getsignal(signal.SIGINT)
     with pytest.raises(KeyboardInterrupt):
         with preemption.notice() as flag:
             signal.raise_signal(signal.SIGINT)
             assert flag.requested and flag.signal_name == "SIGINT"
             signal.raise_signal(signal.SIGINT)
             pytest.fail("the second SIGINT must raise KeyboardInterrupt")
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 # ----------------------------------------------------------------------------- SIGTERM in the loop
