@@ -13,7 +13,15 @@ from urbannav_jax.config import SynthConfig
 from urbannav_jax.runtime.controller import Command, Pose2D, integrate
 from urbannav_jax.sim import episodes as E
 from urbannav_jax.sim import world
-from urbannav_jax.sim.agents import OracleDriver, PolicyDriver, SimConfig, steps_after_arrival
+from urbannav_jax.sim.agents import (
+    MODE_PROBS,
+    MODES,
+    OracleDriver,
+    PathMemory,
+    PolicyDriver,
+    SimConfig,
+    steps_after_arrival,
+)
 from urbannav_jax.sim.cli import ClosedLoopError, main
 from urbannav_jax.sim.rollout import EpisodeResult, run_episode, spl
 from urbannav_jax.synth.build import Encoders, split_trajectory
@@ -290,7 +298,7 @@ def test_a_pose_with_no_landmark_in_range_sees_none(enc):
 
 
 @pytest.mark.parametrize("flag, value", [("--arrival-threshold", "1.5"), ("--arrival-steps", "0"),
-                                         ("--drive-on", "soon"), ("--drive-on", "-3")])
+                                         ("--drive-on", "soon"), ("--drive-on", "-3"), ("--mode-memory", "1.0")])
 def test_a_bad_arrival_rule_is_refused_before_any_episode(tiny_run, tmp_path, flag, value):
     with pytest.raises(ClosedLoopError, match=flag):
         main([str(tiny_run), flag, value, "--out", str(tmp_path / "cl")])
@@ -456,3 +464,62 @@ def test_recorded_states_carry_what_the_policy_saw_and_the_walkers_way(tiny_run,
     with np.load(near_turns) as f:
         some = f["obs"]
     assert 0 < len(some) < n and all((a["obs"] == x).all(axis=(1, 2)).any() for x in some)
+
+
+class _TwoPaths:
+    """A two-path policy: a left and a right turn, with the scores given step by step."""
+
+    spec = None
+
+    def __init__(self, scores):
+        self.scores = iter(scores)
+
+    def __call__(self, **inputs):
+        from urbannav_jax.runtime import bundle
+
+        bend = np.linspace(0.0, 2.0, 8) ** 2 / 4
+        z = np.arange(1.0, 9.0)
+        modes = np.stack([np.stack([-bend, z], -1), np.stack([bend, z], -1)])[None]  # (1, 2, 8, 2)
+        p = next(self.scores)
+        return {bundle.WAYPOINTS: modes[:, int(p < 0.5)], MODES: modes, MODE_PROBS: np.array([[p, 1 - p]])}
+
+
+def _follow(memory: float, scores) -> list[str]:
+    """Walk straight ahead one step per call; which way each step's chosen path bends."""
+    from urbannav_jax.runtime import bundle
+
+    mem = PathMemory(_TwoPaths(scores), memory, metres_per_step=1.3)
+    sides = []
+    for k in range(len(scores)):
+        mem.pose = (np.array([0.0, 1.3 * k]), 0.0)
+        sides.append("left" if mem()[bundle.WAYPOINTS][0, -1, 0] < 0 else "right")
+    return sides
+
+
+def test_a_memory_over_the_path_scores_keeps_a_lasting_preference_through_close_calls():
+    scores = [0.9, 0.8, 0.45, 0.55, 0.45, 0.4, 0.3, 0.2, 0.1]  # left, then close calls, then right
+    assert _follow(0.0, scores) == ["left", "left", "right", "left", "right", "right", "right", "right", "right"]
+    with_memory = _follow(0.7, scores)
+    assert with_memory[:6] == ["left"] * 6  # the close calls no longer flip the turn
+    assert with_memory[-1] == "right"  # a lasting change of preference still wins
+
+
+def test_the_mode_memory_drives_a_several_path_policy_and_leaves_a_one_path_policy_be(tiny_run, tmp_path, monkeypatch):
+    from export_runs import make_run_dir
+
+    calls, call = [], PathMemory.__call__
+    monkeypatch.setattr(PathMemory, "__call__", lambda self, **inputs: calls.append(1) or call(self, **inputs))
+
+    path = tmp_path / "tiny_modes"
+    run = make_run_dir(path, d_v=TINY.d_v, d_t=TINY.d_t, waypoint_modes=3)
+    cfg = run.config
+    run.write_config(dataclasses.replace(cfg, synth=TINY, data=dataclasses.replace(cfg.data, dataset="urbannav_synth")))
+    args = ["--episodes", "1", "--split", "seen", "--conditions", "normal", "--no-oracle", "--no-random-instruction",
+            "--video", "0"]
+    assert main([str(path), *args, "--mode-memory", "0.7", "--out", str(tmp_path / "modes")]) == 0
+    assert len((tmp_path / "modes" / "episodes.csv").read_text().splitlines()) == 2 and calls
+    calls.clear()
+    assert main([str(tiny_run), *args, "--out", str(tmp_path / "plain")]) == 0
+    assert main([str(tiny_run), *args, "--mode-memory", "0.7", "--out", str(tmp_path / "memory")]) == 0
+    assert ((tmp_path / "plain" / "episodes.csv").read_text()
+            == (tmp_path / "memory" / "episodes.csv").read_text()) and not calls

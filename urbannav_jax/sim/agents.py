@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
+import math
 from dataclasses import dataclass
 
 import jax
@@ -32,6 +33,8 @@ from urbannav_jax.sim.episodes import Episode
 from urbannav_jax.synth import picture
 
 PEDESTRIAN_RULES = ("at_fault", "any", "none")
+# RunPolicy's outputs beside the bundle's: every predicted path (B, K, P, 2) and its score (B, K)
+MODES, MODE_PROBS = "modes", "mode_probs"
 
 
 @dataclass(frozen=True)
@@ -64,8 +67,15 @@ class SimConfig:
     # seen, never a collision).
     pedestrian_collisions: str = "at_fault"
     at_fault_speed: float = 0.1  # m/s: below this the agent is standing, and a contact is not its fault
+    # A policy with several predicted paths (model.waypoint_modes > 1) follows the best-scored one of
+    # each step (0, as it was trained and as the bundle exports it), or the best of its path scores
+    # filtered over the steps with this much memory (``PathMemory``): at a corner the scores of the
+    # turning and the straight path are close, and the per-step choice flips between them.
+    mode_memory: float = 0.0
 
     def __post_init__(self):
+        if not 0.0 <= self.mode_memory < 1.0:
+            raise ValueError(f"mode_memory={self.mode_memory!r}: expected a number in [0, 1)")
         if self.pedestrian_collisions not in PEDESTRIAN_RULES:
             raise ValueError(f"pedestrian_collisions={self.pedestrian_collisions!r}: expected one of "
                              f"{', '.join(PEDESTRIAN_RULES)}")
@@ -98,10 +108,10 @@ class RunPolicy:
 
     def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
         image = inputs.get(bundle.IMAGE)
-        wp, heading, prob = self._fn(self.variables, inputs[bundle.OBS_FEATURES], inputs[bundle.TEXT_FEATURE],
-                                     inputs[bundle.PAST_POSES], image)
+        wp, heading, prob, modes, mode_probs = self._fn(
+            self.variables, inputs[bundle.OBS_FEATURES], inputs[bundle.TEXT_FEATURE], inputs[bundle.PAST_POSES], image)
         return {bundle.WAYPOINTS: np.asarray(wp), bundle.HEADINGS: np.asarray(heading),
-                bundle.ARRIVAL_PROB: np.asarray(prob)}
+                bundle.ARRIVAL_PROB: np.asarray(prob), MODES: np.asarray(modes), MODE_PROBS: np.asarray(mode_probs)}
 
 
 @functools.cache
@@ -114,9 +124,45 @@ def _jitted(model_cfg, text_blind: bool):
         else:  # no orientation head: the direction of each predicted step
             d = jnp.diff(out.waypoints, axis=1, prepend=jnp.zeros_like(out.waypoints[:, :1]))
             heading = jnp.arctan2(d[..., 0], d[..., 1])
-        return out.waypoints, heading, jax.nn.sigmoid(out.arrival_logit)
+        if out.modes is None:
+            modes, mode_probs = out.waypoints[:, None], jnp.ones(out.waypoints.shape[:1] + (1,))
+        else:
+            modes, mode_probs = out.modes, jax.nn.softmax(out.mode_logits, axis=-1)
+        return out.waypoints, heading, jax.nn.sigmoid(out.arrival_logit), modes, mode_probs
 
     return jax.jit(run)
+
+
+class PathMemory:
+    """The policy behind the bundle contract, following the best of its path scores filtered over
+    the steps: each step's path k inherits the filtered score of the last step's path nearest to it
+    (in the world frame, one step on), ``b_k = (1 - memory) p_k + memory b_last[nearest]``,
+    renormalised. One score of a close call no longer decides the turn; a lasting preference does.
+    ``pose`` (xz, psi) is the agent's, set before each call (the driver knows its odometry)."""
+
+    def __init__(self, policy: RunPolicy, memory: float, metres_per_step: float):
+        self.policy, self.memory, self.scale = policy, memory, metres_per_step
+        self.spec = policy.spec
+        self.pose: tuple[np.ndarray, float] | None = None
+        self._paths: np.ndarray | None = None  # (K, P, 2) the last step's paths, world metres
+        self._belief: np.ndarray | None = None  # (K,) their filtered scores
+
+    def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
+        out = self.policy(**inputs)
+        modes, probs = out[MODES][0], out[MODE_PROBS][0].astype(np.float64)
+        xz, psi = self.pose
+        s, c = math.sin(psi), math.cos(psi)
+        # egocentric [x right, z forward] step units -> world xz metres (world.relative_to inverted)
+        paths = xz + self.scale * np.stack([modes[..., 0] * c + modes[..., 1] * s,
+                                            -modes[..., 0] * s + modes[..., 1] * c], axis=-1)
+        if self._paths is None:
+            belief = probs
+        else:  # the agent has moved about one step along: compare path k with the last ones one step on
+            gap = np.linalg.norm(paths[:, None, :-1] - self._paths[None, :, 1:], axis=-1).mean(-1)  # (K, K')
+            belief = (1.0 - self.memory) * probs + self.memory * self._belief[gap.argmin(axis=1)]
+        self._paths, self._belief = paths, belief / belief.sum()
+        out[bundle.WAYPOINTS] = modes[int(self._belief.argmax())][None]
+        return out
 
 
 def navigator_config(sim: SimConfig, context: int) -> NavigatorConfig:
@@ -141,7 +187,10 @@ class PolicyDriver:
                  drive_on: int | None = None):
         # The Navigator itself never stops (arrival_steps out of reach); act() applies its rule.
         cfg = dataclasses.replace(navigator_config(sim, policy.cfg.sampler.context), arrival_steps=1 << 30)
-        self.nav = Navigator(policy, cfg)
+        # several paths and a memory over their scores: the Navigator follows the filtered choice
+        self.memory = PathMemory(policy, sim.mode_memory, sim.step_length_m) \
+            if sim.mode_memory > 0 and policy.cfg.model.waypoint_modes > 1 else None
+        self.nav = Navigator(policy if self.memory is None else self.memory, cfg)
         self.arrival_steps = sim.arrival_steps
         # steps to drive once the rule fires: calibrated on the run's training walks (sim.arrival), or
         # the label's own count
@@ -158,6 +207,8 @@ class PolicyDriver:
         """Fill the Navigator's context with the walk that led to the start (as every training
         window has 8 walking frames), then start the arrival state over (``set_goal``)."""
         for f, o, p in zip(features, odometry, pixels):
+            if self.memory is not None:
+                self.memory.pose = world.from_pose2d(o)
             self.nav.step(feature=f, odometry=o, pixels=p)
             self.context.append(f)
         self.nav.set_goal(self.text)
@@ -168,6 +219,8 @@ class PolicyDriver:
         reported streak, so that the loop can drive on for the rest of the horizon."""
         if self.countdown is not None and self.countdown <= 0:
             return Command(0.0, 0.0), True, float("nan")
+        if self.memory is not None:
+            self.memory.pose = world.from_pose2d(odometry)
         step = self.nav.step(feature=feature, odometry=odometry, pixels=pixels)
         self.context.append(feature)
         self.plan = step.waypoints

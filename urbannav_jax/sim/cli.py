@@ -137,6 +137,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--drive-on", default="auto", metavar="auto|label|N",
                    help="steps driven once the arrival rule fires: auto (default) calibrates each run on its "
                         "own training walks, label takes the label's count (pred + 2 - arrival steps)")
+    p.add_argument("--mode-memory", type=float, default=SimConfig.mode_memory,
+                   help="with several predicted paths (model.waypoint_modes > 1): 0 (default) follows each "
+                        "step's best-scored path, as the policy was trained and exported; a memory in (0, 1) "
+                        "follows the best of the path scores filtered over the steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--video", type=int, default=4, help="episodes drawn into episodes.mp4 (0: none)")
     p.add_argument("--out", type=Path, default=None)
@@ -166,8 +170,10 @@ def main(argv: list[str] | None = None) -> int:
         raise ClosedLoopError(f"--arrival-steps {args.arrival_steps}: expected an integer >= 1")
     if args.drive_on not in ("auto", "label") and not (args.drive_on.isdigit() and int(args.drive_on) >= 0):
         raise ClosedLoopError(f"--drive-on {args.drive_on}: expected auto, label or an integer >= 0")
+    if not 0.0 <= args.mode_memory < 1.0:
+        raise ClosedLoopError(f"--mode-memory {args.mode_memory}: expected a number in [0, 1)")
     sim = SimConfig(pedestrian_collisions=args.pedestrian_collisions, arrival_threshold=args.arrival_threshold,
-                    arrival_steps=args.arrival_steps)
+                    arrival_steps=args.arrival_steps, mode_memory=args.mode_memory)
     out = args.out or args.run_dir / "closed_loop"
     t0 = time.perf_counter()
     enc = Encoders.of(cfg.synth)
