@@ -152,6 +152,7 @@ def test_after_the_arrival_rule_fires_the_agent_drives_on_to_the_labels_goal_fra
         arrived_streak=next(streak), command=Command(1.3, 0.0), arrival_prob=0.9, waypoints=np.zeros((pred, 2))))
     driver.arrival_steps, driver.countdown = sim.arrival_steps, None
     driver.horizon = steps_after_arrival(pred, sim)  # as PolicyDriver.__init__ sets it
+    driver.memory = None  # one path: no memory over path scores
     driver.context = deque(maxlen=8)
     moves = 0
     while not driver.act(None, None, None)[1]:
