@@ -59,11 +59,23 @@ def test_bad_file_names_the_file(tmp_path):
 
 
 def test_shipped_configs_load_and_round_trip(tmp_path):
-    for name in ("small.yaml", "official.yaml"):
+    names = sorted(p.name for p in (ROOT / "configs").glob("*.yaml"))
+    assert {"small.yaml", "official.yaml", "grounded.yaml", "grounded_closed_loop.yaml"} <= set(names)
+    for name in names:
         cfg = config_lib.load_config(ROOT / "configs" / name)
         dumped = tmp_path / name
         dumped.write_text(config_lib.dump_yaml(cfg))
         assert config_lib.load_config(dumped) == cfg
+
+
+def test_the_closed_loop_recipe_is_grounded_with_its_documented_changes():
+    """The reference doc measures configs/grounded.yaml with these overrides; the recipe file must
+    stay that and nothing else (but its run name)."""
+    recipe = config_lib.load_config(ROOT / "configs" / "grounded_closed_loop.yaml")
+    grounded = config_lib.load_config(ROOT / "configs" / "grounded.yaml", [
+        "model.film_context=true", "sampler.context=12", "model.waypoint_modes=3", "train.steps=4000",
+        "train.eval_every=2000", f"train.name={recipe.train.name}"])
+    assert recipe == grounded
 
 
 def test_help_lists_every_key_without_importing_jax():
