@@ -524,3 +524,12 @@ def test_the_mode_memory_drives_a_several_path_policy_and_leaves_a_one_path_poli
     assert main([str(tiny_run), *args, "--mode-memory", "0.7", "--out", str(tmp_path / "memory")]) == 0
     assert ((tmp_path / "plain" / "episodes.csv").read_text()
             == (tmp_path / "memory" / "episodes.csv").read_text()) and not calls
+
+
+def test_from_relative_inverts_relative_to():
+    rng = np.random.default_rng(0)
+    pts, origin = rng.normal(size=(3, 5, 2)) * 10, np.array([4.0, -2.0])
+    q = world.relative_to(pts, origin, 0.7, 1.35)
+    assert np.allclose(world.from_relative(q, origin, 0.7, 1.35), pts)
+    # a point one step straight ahead of a camera facing +x (yaw pi/2) lies 1.35 m along +x
+    assert np.allclose(world.from_relative(np.array([0.0, 1.0]), origin, np.pi / 2, 1.35), origin + [1.35, 0.0])

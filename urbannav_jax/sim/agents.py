@@ -15,7 +15,6 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
-import math
 from dataclasses import dataclass
 
 import jax
@@ -150,11 +149,7 @@ class PathMemory:
     def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
         out = self.policy(**inputs)
         modes, probs = out[MODES][0], out[MODE_PROBS][0].astype(np.float64)
-        xz, psi = self.pose
-        s, c = math.sin(psi), math.cos(psi)
-        # egocentric [x right, z forward] step units -> world xz metres (world.relative_to inverted)
-        paths = xz + self.scale * np.stack([modes[..., 0] * c + modes[..., 1] * s,
-                                            -modes[..., 0] * s + modes[..., 1] * c], axis=-1)
+        paths = world.from_relative(modes, *self.pose, self.scale)  # (K, P, 2) world metres
         if self._paths is None:
             belief = probs
         else:  # the agent has moved about one step along: compare path k with the last ones one step on

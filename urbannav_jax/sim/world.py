@@ -42,6 +42,12 @@ def relative_to(p: np.ndarray, origin: np.ndarray, yaw: float, scale: float) -> 
     return np.stack([d[..., 0] * c - d[..., 1] * s, d[..., 0] * s + d[..., 1] * c], -1) / scale
 
 
+def from_relative(q: np.ndarray, origin: np.ndarray, yaw: float, scale: float) -> np.ndarray:
+    """``relative_to`` inverted: [x right, z forward] points in ``scale`` metres -> world xz."""
+    s, c = np.sin(yaw), np.cos(yaw)
+    return origin + scale * np.stack([q[..., 0] * c + q[..., 1] * s, -q[..., 0] * s + q[..., 1] * c], -1)
+
+
 def unicycle(xz: np.ndarray, psi: float, command: Command, dt: float) -> tuple[np.ndarray, float]:
     """The pose after driving ``command`` (linear m/s, angular rad/s CCW = left) for ``dt`` seconds:
     the exact circular arc (a straight line when the angular rate is ~0)."""
