@@ -6,7 +6,7 @@
 #           policy and its text-blind control for 2000 steps each, prints Table 1. Before intersection
 #           decisions the policy predicts the side of the turn from the instruction (see
 #           `python -m urbannav_jax.sim.decision_windows RUN_DIR`), which configs/small.yaml does not.
-#           For the closed loop, configs/grounded_closed_loop.yaml adds the corner changes and 2x the steps.
+#           For the closed loop, configs/grounded_closed_loop.yaml adds the corner changes and 4x the steps.
 #
 # Why each change (docs/REFERENCE.md, "Reading the instruction at decisions"):
 #   synth.walks_per_city 192   with 48 walks a city the policy memorises each training walk's turns

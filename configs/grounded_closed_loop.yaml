@@ -1,11 +1,12 @@
-# configs/grounded.yaml with what it takes to read the instruction near the corners, trained twice
-# as long: the recipe measured in closed loop.
+# configs/grounded.yaml with what it takes to read the instruction near the corners, trained four
+# times as long: the recipe measured in closed loop.
 #
 # Launch:   python train.py --config configs/grounded_closed_loop.yaml
 #           urbannav closed-loop runs/urbannav_grounded_closed_loop \
 #               --compare runs/urbannav_grounded_closed_loop_text_blind --pedestrian-collisions none
 # Expect:   shares data/grounded with configs/grounded.yaml (built on first use), trains the policy
-#           and its text-blind control for 4000 steps each (12 minutes on a 2-core CPU).
+#           and its text-blind control for 8000 steps each (42 minutes on a 2-core CPU shared
+#           with a second such job).
 #
 # Why each change from configs/grounded.yaml (docs/REFERENCE.md, "Reading the instruction at
 # decisions" and "In closed loop: the side on the approach, and the agent's own states"):
@@ -15,8 +16,10 @@
 #                              walker chose the turn
 #   model.waypoint_modes 3     one regressed path averages the walkers' ways at a corner; three
 #                              paths and a score for each keep the turn
-#   train.steps 4000           at 2000 steps one seed in three plans fewer turns than its control
-#                              in closed loop; at 4000 every seed succeeds on routes with a decision
+#   train.steps 8000           validation AOE still falls at 2000 and at 4000 steps; at 4000 the
+#                              policy succeeds on routes with a decision but takes the turns in
+#                              sight no more often than its control, at 8000 it takes more on
+#                              every seed (3 seeds: 53% against 39%)
 data:
   dataset: urbannav_synth
   root: data/grounded
@@ -44,8 +47,8 @@ optim:
 train:
   name: urbannav_grounded_closed_loop
   batch_size: 64
-  steps: 4000
-  eval_every: 2000
+  steps: 8000
+  eval_every: 4000
   log_every: 100
   controls: [text_blind]
   decision_share: 0.5

@@ -73,8 +73,8 @@ def test_the_closed_loop_recipe_is_grounded_with_its_documented_changes():
     stay that and nothing else (but its run name)."""
     recipe = config_lib.load_config(ROOT / "configs" / "grounded_closed_loop.yaml")
     grounded = config_lib.load_config(ROOT / "configs" / "grounded.yaml", [
-        "model.film_context=true", "sampler.context=12", "model.waypoint_modes=3", "train.steps=4000",
-        "train.eval_every=2000", f"train.name={recipe.train.name}"])
+        "model.film_context=true", "sampler.context=12", "model.waypoint_modes=3", "train.steps=8000",
+        "train.eval_every=4000", f"train.name={recipe.train.name}"])
     assert recipe == grounded
 
 
