@@ -289,10 +289,7 @@ class OracleDriver:
         """Pure pursuit towards the route point LOOKAHEAD_M ahead, shifted by ``offset`` to the
         right; all arrays over K candidates. (linear, angular) speeds."""
         p, n = points_at(self.ep.route, self.s_V, s + self.LOOKAHEAD_M)
-        target = p + offset[:, None] * n - xz
-        sn, cs = np.sin(psi), np.cos(psi)
-        fwd = target[:, 0] * sn + target[:, 1] * cs
-        right = target[:, 0] * cs - target[:, 1] * sn
+        right, fwd = world.relative_to(p + offset[:, None] * n, xz, psi, 1.0).T  # metres
         bearing = np.arctan2(right, fwd)
         dist = np.maximum(np.hypot(fwd, right), 1e-6)
         w = np.clip(-2.0 * v * np.sin(bearing) / dist, -2 * self.sim.max_w, 2 * self.sim.max_w)
