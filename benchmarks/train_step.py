@@ -4,12 +4,18 @@ PyTorch step and this machine's peak matmul rate, measured in the same run.
     python benchmarks/train_step.py --fusion mlp --dims official --batch 16 64 --precision f32 bf16 --torch \\
         --json /tmp/train_step.json                       # the table against the authors' step
     python benchmarks/train_step.py --batch 16 --precision bf16 --breakdown   # where the step's time goes
+    python benchmarks/train_step.py --dims main --batch 64 --precision f32 --breakdown   # the main job's step
+    python benchmarks/train_step.py --dims main --batch 64 --precision f32 --profile /tmp/prof  # an xprof trace
 
 The step is the training program's own: ``loop.init_train_state``, ``optim.make_optimizer`` and
 ``loop.compile_train_step`` on ``train.precision`` (the config key), fed a fresh device batch per
 step as the loop feeds it (state and batch are donated). ``--breakdown`` also times the loss
 forward alone, forward+backward (value and grad), and the optimizer update alone (``tx.update``
-+ ``apply_updates`` on a gradient-shaped tree). ``--torch`` times the authors' module
++ ``apply_updates`` on a gradient-shaped tree) beside its memory-bandwidth floor: AdamW reads the
+params, gradients and both moments and writes params and moments, seven array passes, timed here
+as 3.5 x one jitted ``x * a + b`` pass (one read, one write) over a params-shaped tree; a global-norm
+clip adds one more read of the gradients. ``--dims main`` is the main job's step: ``configs/small.yaml``
+on the embedded benchmark's feature widths. ``--torch`` times the authors' module
 (``tests/authors_torch_models.py``) with their losses and ``torch.optim.AdamW`` (fused when this
 torch has it, else foreach), float32 and under ``torch.autocast(bfloat16)``.
 
@@ -18,6 +24,8 @@ A shared CPU has slow phases, so all configurations are built first and then tim
 theirs; the best round is reported with the spread (worst round) and ``/proc/loadavg`` before
 and after. FLOPs are XLA's count for the
 compiled step (``cost_analysis``); "peak" is a 2048^3 matmul in float32 and in bfloat16.
+``--profile DIR`` writes a ``jax.profiler`` trace of a few steps of each case into DIR (open it with
+``xprof --logdir DIR``; the step's named scopes are those of ``training/profiling.py``).
 """
 
 from __future__ import annotations
@@ -52,7 +60,10 @@ IMAGE_SIZE = 224
 DIMS = {
     "official": (dict(attn_dim=1024, num_layers=4, num_heads=8), 1024, 512),
     "small": (dict(attn_dim=256, num_layers=2, num_heads=4), 384, 512),
+    # the main job: configs/small.yaml (its model, losses and optimizer) on the embedded benchmark's widths
+    "main": ({}, 768, 512),
 }
+MAIN_CONFIG = ROOT / "configs" / "small.yaml"
 FUSIONS = ("film", "mlp", "film_image", "cross_attention")
 TORCH_MODELS = {"mlp": "AuthorsMLP", "cross_attention": "AuthorsCrossAttention", "film_image": "AuthorsFiLM"}
 
@@ -78,8 +89,10 @@ def random_batch(b: int, d_v: int, d_t: int, *, image: bool, seed: int = 0) -> B
 def make_config(fusion: str, dims: str, batch: int, precision: str) -> config_lib.Config:
     model, _, _ = DIMS[dims]
     overrides = [f"model.{k}={v}" for k, v in model.items()]
-    overrides += [f"model.fusion={fusion}", f"train.batch_size={batch}", f"train.precision={precision}"]
-    return config_lib.load_config(None, overrides)
+    overrides += [f"train.batch_size={batch}", f"train.precision={precision}"]
+    if dims == "main":  # the main job's own model: its fusion is the config's
+        return config_lib.load_config(MAIN_CONFIG, overrides)
+    return config_lib.load_config(None, overrides + [f"model.fusion={fusion}"])
 
 
 # ----------------------------------------------------------------------------- ours
@@ -164,8 +177,9 @@ def breakdown_calls(step: OurStep) -> dict[str, Callable[[], Any]]:
         u, o = step.tx.update(g, o, p)
         return optax.apply_updates(p, u), o
 
+    one_pass = jax.jit(lambda x: jax.tree.map(lambda a: a * 1.0001 + 1e-6, x))  # 1 read + 1 write per param
     calls = {"forward": lambda: forward(params), "forward+backward": lambda: fwd_bwd(params),
-             "optimizer update": lambda: update(grads, opt_state, params)}
+             "optimizer update": lambda: update(grads, opt_state, params), "one pass": lambda: one_pass(params)}
     for fn in calls.values():
         jax.block_until_ready(fn())
     return calls
@@ -197,7 +211,7 @@ def build_torch(fusion: str, dims: str, batch: int, precision: str) -> TorchStep
         import torch
     except ImportError:
         return None
-    if fusion not in TORCH_MODELS:
+    if fusion not in TORCH_MODELS or dims == "main":  # the authors have no counterpart of the main job's model
         return None
     sys.path.insert(0, str(ROOT / "tests"))
     import authors_torch_models as authors
@@ -268,6 +282,16 @@ def peak_matmul_flops(n: int = 2048, repeats: int = 5) -> dict[str, float]:
     return out
 
 
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown CPU"
+
+
 def loadavg() -> str:
     try:
         return Path("/proc/loadavg").read_text().split(" ", 3)[:3].__str__()
@@ -295,11 +319,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--breakdown", action="store_true", help="also time forward, forward+backward, optimizer")
     ap.add_argument("--torch", action="store_true", help="also time the authors' PyTorch step, alternating")
     ap.add_argument("--json", type=Path, help="write the results here (atomically)")
+    ap.add_argument("--profile", type=Path, help="write a jax.profiler trace of each case's step here")
     args = ap.parse_args(argv)
 
     load_before = loadavg()
     peak = peak_matmul_flops()
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPU cores; loadavg {load_before}")
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {cpu_model()}, {os.cpu_count()} CPU cores; "
+          f"loadavg {load_before}")
     print(f"peak matmul (2048^3): f32 {peak['f32'] / 1e9:,.0f} GFLOP/s, bf16 {peak['bf16'] / 1e9:,.0f} GFLOP/s")
     cases = []
     for b in args.batch:
@@ -315,16 +341,24 @@ def main(argv: list[str] | None = None) -> None:
                 times["theirs"].append(theirs.run(args.iters))
             for k, fn in parts.items():
                 times[k].append(time_call(fn, args.iters))
+    if args.profile:
+        for ours, _, _, _ in cases:
+            with jax.profiler.trace(str(args.profile)):
+                ours.window(args.iters)
+        print(f"profile of {args.iters} steps per case written to {args.profile} (xprof --logdir {args.profile})")
     peak_after = peak_matmul_flops()
     peak = {k: max(v, peak_after[k]) for k, v in peak.items()}
     rows = []
     for ours, theirs, parts, times in cases:
         b, prec = ours.batch, ours.cfg.train.precision
-        row = {"fusion": args.fusion, "dims": args.dims, "batch": b, "precision": prec, "params": ours.params,
+        row = {"fusion": ours.cfg.model.fusion, "dims": args.dims, "batch": b, "precision": prec, "params": ours.params,
                "compile_s": ours.compile_s, "flops_per_step": ours.flops, **summarise(times["ours"], args.iters, b)}
         row["flop_s"] = ours.flops / (row["step_ms"] / 1e3)
         row["peak_fraction"] = row["flop_s"] / peak[prec]
         row["breakdown_ms"] = {k: 1e3 * min(times[k]) / args.iters for k in parts}
+        if parts:
+            clip = ours.cfg.optim.grad_clip > 0
+            row["optimizer_floor_ms"] = row["breakdown_ms"].pop("one pass") * (4.0 if clip else 3.5)
         if theirs is not None:
             t = summarise(times["theirs"], args.iters, b)
             row["torch"] = {"name": theirs.name, "optimizer": theirs.optimizer, "params": theirs.params, **t}
@@ -335,9 +369,9 @@ def main(argv: list[str] | None = None) -> None:
           f"peak (best of start and end) f32 {peak['f32'] / 1e9:,.0f}, bf16 {peak['bf16'] / 1e9:,.0f} GFLOP/s")
     print_table(rows)
     if args.json:
-        payload = {"jax": jax.__version__, "cpu_cores": os.cpu_count(), "loadavg_before": load_before,
-                   "loadavg_after": load_after, "peak_matmul_flop_s": peak, "iters": args.iters,
-                   "repeats": args.repeats, "results": rows}
+        payload = {"jax": jax.__version__, "cpu": cpu_model(), "cpu_cores": os.cpu_count(),
+                   "loadavg_before": load_before, "loadavg_after": load_after, "peak_matmul_flop_s": peak,
+                   "iters": args.iters, "repeats": args.repeats, "results": rows}
         atomic.write_text(args.json, json.dumps(payload, indent=2))
 
 
@@ -353,13 +387,15 @@ def print_table(rows: list[dict]) -> None:
               f"({r['samples_s_worst']:.1f}) | {r['step_ms']:.1f} | {r['flops_per_step'] / 1e9:.1f} | "
               f"{r['flop_s'] / 1e9:,.0f} ({100 * r['peak_fraction']:.0f}%) | {theirs} | {ratio} |")
     if any(r["breakdown_ms"] for r in rows):
-        print("\n| B | precision | forward ms | forward+backward ms | optimizer update ms | whole step ms |")
-        print("|---|---|---|---|---|---|")
+        print("\n| B | precision | forward ms | forward+backward ms | optimizer update ms | its bandwidth floor ms "
+              "(ratio) | whole step ms |")
+        print("|---|---|---|---|---|---|---|")
         for r in rows:
             if r["breakdown_ms"]:
-                bd = r["breakdown_ms"]
+                bd, floor = r["breakdown_ms"], r["optimizer_floor_ms"]
                 print(f"| {r['batch']} | {r['precision']} | {bd['forward']:.1f} | {bd['forward+backward']:.1f} | "
-                      f"{bd['optimizer update']:.1f} | {r['step_ms']:.1f} |")
+                      f"{bd['optimizer update']:.1f} | {floor:.1f} ({bd['optimizer update'] / floor:.2f}x) | "
+                      f"{r['step_ms']:.1f} |")
 
 
 if __name__ == "__main__":

@@ -177,3 +177,14 @@ def test_a_nan_state_is_never_checkpointed(data_root, tmp_path, monkeypatch):
         assert ckpt.latest_step() == 2  # the last finite state; step 3 was refused
     finally:
         ckpt.close()
+
+
+def test_profile_window_writes_a_trace_with_the_named_scopes(data_root, tmp_path):
+    cfg = loop_cfg(data_root, tmp_path, "train.name=prof", "train.steps=4", "train.log_every=2",
+                   "train.profile=1:3")
+    loop.train_and_evaluate(cfg)
+    traces = sorted((tmp_path / "prof" / "profile" / "plugins" / "profile").glob("*/*.xplane.pb"))
+    assert len(traces) == 1, traces  # one window, one trace, in the layout xprof and TensorBoard read
+    raw = traces[0].read_bytes()
+    for scope in (b"data wait", b"forward", b"backward", b"optimizer"):
+        assert scope in raw, scope

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -250,6 +251,10 @@ class TrainConfig:
     # all devices; the "data" axis gets the rest (device count / fsdp). 1 = plain data parallel. The
     # checkpoint restores onto any layout, so a resumed run may change it (urbannav_jax/training/distributed.py)
     fsdp: int = field(default=1, metadata=_RESUMABLE)
+    # "START:STOP": a jax.profiler trace of steps START+1..STOP (0-based START, as train.stop_after
+    # counts) into <run>/profile/, for xprof or TensorBoard's profile plugin (training/profiling.py);
+    # "" = off
+    profile: str = field(default="", metadata=_RESUMABLE)
 
 
 @dataclass(frozen=True)
@@ -465,12 +470,27 @@ def _apply(cfg: Any, updates: dict[str, Any], source: str, prefix: str = "",
     return dataclasses.replace(cfg, **changes)
 
 
+class _YamlLoader(yaml.SafeLoader):
+    """YAML 1.1 reads ``100:110`` as the base-60 integer 6010; here such a value stays a string
+    (``train.profile=100:110``), and every other scalar resolves as in ``yaml.safe_load``."""
+
+
+_YamlLoader.yaml_implicit_resolvers = {k: list(v) for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+for _digit in "+-0123456789":
+    _YamlLoader.yaml_implicit_resolvers.setdefault(_digit, []).insert(
+        0, ("tag:yaml.org,2002:str", re.compile(r"^[-+]?[0-9]+(?::[0-9]+)+$")))
+
+
+def _yaml_load(text: str) -> Any:
+    return yaml.load(text, Loader=_YamlLoader)  # noqa: S506 (a SafeLoader subclass)
+
+
 def parse_override(text: str) -> tuple[str, Any]:
     """``model.attn_dim=256`` -> ("model.attn_dim", 256). Values are read as YAML scalars."""
     if "=" not in text:
         raise ConfigError(f"override {text!r}: expected key=value, e.g. train.steps=200")
     key, raw = text.split("=", 1)
-    value = yaml.safe_load(raw) if raw.strip() else ""
+    value = _yaml_load(raw) if raw.strip() else ""
     return key.strip(), value
 
 
@@ -507,7 +527,7 @@ def _read_yaml(path: Path) -> Any:
     except UnicodeDecodeError as e:
         raise ConfigError(f"{path}: not a YAML text file (byte {e.start} is not UTF-8)") from None
     try:
-        data = yaml.safe_load(text)
+        data = _yaml_load(text)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
@@ -653,6 +673,8 @@ VALUE_RULES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "train.stop_after": (_non_negative, ">= 0 (0 = run to the end)"),
     "train.keep_checkpoints": _POSITIVE,
     "train.fsdp": (_positive, ">= 1 (1 = params replicated on every device)"),
+    "train.profile": ((lambda v: v == "" or _step_window(v) is not None),
+                      "'' (off) or 'START:STOP' with 0 <= START < STOP, e.g. 100:110"),
     "dist.num_processes": (_non_negative, ">= 0 (0 = from the environment)"),
     "dist.process_id": ((lambda v: v >= -1), ">= -1 (-1 = from the environment)"),
     "eval.batch_size": _POSITIVE,
@@ -688,6 +710,19 @@ VALUE_RULES: dict[str, tuple[typing.Callable[[Any], bool], str]] = {
     "curate.vlm_landmark_height_m": _POSITIVE,
     "curate.vlm_walking_speed_mps": _NON_NEGATIVE,
 }
+
+
+def _step_window(spec: str) -> tuple[int, int] | None:
+    start, sep, stop = spec.partition(":")
+    if not sep or not start.strip().isdigit() or not stop.strip().isdigit():
+        return None
+    window = int(start), int(stop)
+    return window if window[0] < window[1] else None
+
+
+def profile_window(cfg: Any) -> tuple[int, int] | None:
+    """``train.profile`` as (START, STOP) steps, or None when it is off."""
+    return _step_window(cfg.train.profile) if cfg.train.profile else None
 
 
 def _get(cfg: Any, key: str) -> Any:

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from urbannav_jax.config import Config, ModelConfig
+from urbannav_jax.config import Config, ModelConfig, profile_window
 from urbannav_jax.data import pipeline
 from urbannav_jax.data.batch import Batch
 from urbannav_jax.data.store import FeatureStore
@@ -33,7 +33,7 @@ from urbannav_jax.errors import UserError
 from urbannav_jax.evaluation import scoring
 from urbannav_jax.evaluation.predictions import policy_predictor
 from urbannav_jax.models import policy
-from urbannav_jax.training import checkpointing, distributed, losses, optim, preemption, run_files
+from urbannav_jax.training import checkpointing, distributed, losses, optim, preemption, profiling, run_files
 
 # Metrics whose window value is the last step's (a state, a schedule), not the window mean.
 LAST_VALUE_METRICS = ("lr", "param_norm", "update_norm")
@@ -108,13 +108,17 @@ def train_step(state: TrainState, batch: Batch, key: jax.Array, diagnostics: jax
 
     def loss_fn(params):
         variables = {"params": params, "batch_stats": state.batch_stats}
-        out = policy.apply(variables, batch, cfg.model, train=True, rng=rng)
-        total, terms = losses.compute_losses(out, batch, cfg.loss, weights)
+        with jax.named_scope("forward"):  # the profile's scopes (training/profiling.py)
+            out = policy.apply(variables, batch, cfg.model, train=True, rng=rng)
+        with jax.named_scope("loss"):
+            total, terms = losses.compute_losses(out, batch, cfg.loss, weights)
         return total, (terms, out.batch_stats)
 
-    (total, (terms, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
+    with jax.named_scope("backward"):
+        (total, (terms, batch_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    with jax.named_scope("optimizer"):
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
     # The update norm is taken from new - old params, not from ``updates``: an operand of the cond
     # would be materialised, a full extra write and read of every parameter; this way XLA fuses
     # the update into the parameter write. They differ by float rounding only.
@@ -148,7 +152,21 @@ def compile_train_step(cfg: Config, tx, mesh, state: TrainState, example: Batch,
         # them as soon as the step has read them, which is the point.
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
         return step_fn.lower(state, distributed.to_global(example, data_sharding), key,
-                             jax.ShapeDtypeStruct((), jnp.bool_, sharding=repl)).compile()
+                             jax.ShapeDtypeStruct((), jnp.bool_, sharding=repl)).compile(
+            compiler_options=step_compiler_options())
+
+
+# XLA:CPU hands dots, reductions and (optionally) elementwise ops to YNNPACK. Its dots are the
+# fast ones at every size measured, but its reductions (the norms of LayerNorm and BatchNorm, the
+# gradient norm) cost a fixed overhead per call that dominates the small config's step: 27.5 ms a
+# step with them, 21.5 ms with dots only, and no measurable change at the official dims
+# (benchmarks/train_step.py, docs/performance.md).
+CPU_STEP_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT"}
+
+
+def step_compiler_options() -> dict[str, str]:
+    """XLA options the train step is compiled with on this backend (none off the CPU)."""
+    return dict(CPU_STEP_OPTIONS) if jax.default_backend() == "cpu" else {}
 
 
 # ----------------------------------------------------------------------------- the program
@@ -347,12 +365,17 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
                 or bool(cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0))
 
     stopped = end  # the step the loop reached: ``end``, or the step a preemption notice ended
+    profiler = profiling.StepProfiler(profile_window(cfg), run.path / "profile", enabled=distributed.is_primary())
     try:
         with preemption.notice() as notice:
             for step in range(start, end):
                 done = step + 1
-                batch = distributed.to_global(next(iterator), data_sharding)
-                state, m = compiled(state, batch, step_key, report if reported(done) else quiet)
+                profiler.before_step(step)
+                with profiling.annotate("data wait"):
+                    batch = distributed.to_global(next(iterator), data_sharding)
+                with profiling.annotate("step"):
+                    state, m = compiled(state, batch, step_key, report if reported(done) else quiet)
+                profiler.after_step(done, state)
                 log.pending.append(m)
                 if done % cfg.train.log_every == 0 or done == end:
                     log.flush(done)
@@ -368,6 +391,7 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
             log.check(stopped)
             ckpt.save(stopped, state, iterator, cfg)
     finally:
+        profiler.stop()  # a window cut short (stop_after, preemption, an error) still writes its trace
         log.bar.close()
         ckpt.close()  # waits for a save in flight, so an error never leaves half a checkpoint
     if stopped < end:

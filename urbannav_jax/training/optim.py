@@ -11,6 +11,7 @@ to reproduce their training, not because it is a good schedule.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import optax
 
@@ -55,17 +56,80 @@ def learning_rate_schedule(cfg: OptimConfig, total_steps: int) -> optax.Schedule
 
 
 def make_optimizer(cfg: OptimConfig, total_steps: int) -> optax.GradientTransformation:
-    """torch.optim.AdamW semantics: decoupled weight decay on every parameter."""
-    adamw = optax.inject_hyperparams(optax.adamw)(
-        learning_rate=learning_rate_schedule(cfg, total_steps),
-        b1=cfg.b1,
-        b2=cfg.b2,
-        eps=1e-8,
-        weight_decay=cfg.weight_decay,
-    )
-    if cfg.grad_clip > 0:
-        return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), adamw)
-    return adamw
+    """torch.optim.AdamW semantics (decoupled weight decay on every parameter), after a global-norm
+    clip when ``cfg.grad_clip > 0``, as one fused transformation (``fused_adamw``)."""
+    return fused_adamw(learning_rate_schedule(cfg, total_steps), b1=cfg.b1, b2=cfg.b2, eps=1e-8,
+                       weight_decay=cfg.weight_decay, clip_norm=cfg.grad_clip)
+
+
+def reference_adamw(learning_rate: optax.Schedule, *, b1: float, b2: float, eps: float, weight_decay: float,
+                    clip_norm: float = 0.0) -> optax.GradientTransformation:
+    """The optax composition ``fused_adamw`` reproduces: its state layout, and its arithmetic."""
+    adamw = optax.inject_hyperparams(optax.adamw)(learning_rate=learning_rate, b1=b1, b2=b2, eps=eps,
+                                                  weight_decay=weight_decay)
+    return optax.chain(optax.clip_by_global_norm(clip_norm), adamw) if clip_norm > 0 else adamw
+
+
+def fused_adamw(learning_rate: optax.Schedule, *, b1: float, b2: float, eps: float, weight_decay: float,
+                clip_norm: float = 0.0) -> optax.GradientTransformation:
+    """``reference_adamw`` with its update written as one elementwise pass per parameter.
+
+    Why own these lines: composed, optax's ``clip_by_global_norm`` then ``adamw`` materialise the
+    clipped gradients and each stage's updates between transformations, and XLA:CPU does not fuse
+    them back; at the official dims (63M float32 parameters) that composition took 190-230 ms an
+    update where AdamW's seven unavoidable array passes cost about 46 ms (benchmarks/optimizer.py).
+    Here every parameter is read once with its gradient and moments, and the new moments and the
+    update are computed from the same registers.
+
+    The state is ``reference_adamw``'s own (``init`` is its init), so checkpoints written with either
+    restore into the other and ``applied_learning_rate`` reads both. The arithmetic is optax's,
+    operation for operation (float32 hyperparameters, the same bias corrections and order), so
+    without clipping the result is bit-identical; with clipping the gradient is scaled by
+    ``clip / norm`` instead of ``select(norm < clip, g, g / norm * clip)``, which differs from
+    optax by at most one rounding of the clipped gradient when the clip is active.
+    """
+    reference = reference_adamw(learning_rate, b1=b1, b2=b2, eps=eps, weight_decay=weight_decay,
+                                clip_norm=clip_norm)
+
+    def update(grads, state, params=None):
+        if params is None:
+            raise ValueError("fused_adamw needs the params (decoupled weight decay)")
+        inject = state[1] if clip_norm > 0 else state
+        adam = inject.inner_state[0]
+        lr_state = inject.hyperparams_states["learning_rate"]
+        hp = {**inject.hyperparams, "learning_rate": jnp.asarray(learning_rate(lr_state.count), jnp.float32)}
+        count = optax.safe_increment(adam.count)
+        beta1, beta2, epsilon, decay = hp["b1"], hp["b2"], hp["eps"], hp["weight_decay"]
+        step_size = -hp["learning_rate"]
+        correction1, correction2 = 1 - beta1 ** count, 1 - beta2 ** count
+        if clip_norm > 0:
+            norm = optax.tree.norm(grads)
+            factor = jnp.where(norm < clip_norm, 1.0, clip_norm / jnp.where(norm < clip_norm, 1.0, norm))
+        else:
+            factor = None
+
+        def leaf(g, m, v, p):
+            if factor is not None:
+                g = g * factor.astype(g.dtype)
+            m = (1 - beta1) * g + beta1 * m  # optax.tree.update_moment
+            v = (1 - beta2) * g ** 2 + beta2 * v  # optax.tree.update_moment_per_elem_norm, order 2
+            u = (m / correction1.astype(m.dtype)) / (jnp.sqrt(v / correction2.astype(v.dtype) + hp["eps_root"])
+                                                     + epsilon)
+            u = step_size * (u + decay * p)
+            return u, m, v
+
+        out = jax.tree.map(leaf, grads, adam.mu, adam.nu, params)
+        pick = lambda i: jax.tree.map(lambda _, o: o[i], grads, out)  # noqa: E731
+        updates, mu, nu = pick(0), pick(1), pick(2)
+        inner = (adam._replace(count=count, mu=mu, nu=nu), *inject.inner_state[1:])
+        inject = inject._replace(count=optax.safe_increment(inject.count), hyperparams=hp,
+                                 hyperparams_states={**inject.hyperparams_states,
+                                                     "learning_rate": lr_state._replace(
+                                                         count=optax.safe_increment(lr_state.count))},
+                                 inner_state=inner)
+        return updates, ((state[0], inject) if clip_norm > 0 else inject)
+
+    return optax.GradientTransformation(reference.init, update)
 
 
 def applied_learning_rate(opt_state):

@@ -231,7 +231,8 @@ def compile_sweep_step(cfg: config_lib.Config, tx, mesh, states, example, keys, 
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
         return fn.lower(states, distributed.to_global(example, data_sh), keys,
-                        jax.ShapeDtypeStruct((), jnp.bool_, sharding=repl), weights).compile()
+                        jax.ShapeDtypeStruct((), jnp.bool_, sharding=repl), weights).compile(
+            compiler_options=loop.step_compiler_options())
 
 
 class _MemberLogs:
