@@ -172,14 +172,23 @@ def breakdown_calls(step: OurStep) -> dict[str, Callable[[], Any]]:
     fwd_bwd = jax.jit(jax.value_and_grad(loss))
     grads = jax.tree.map(lambda p: jnp.full_like(p, 1e-3), params)
 
-    @jax.jit
-    def update(g, o, p):
-        u, o = step.tx.update(g, o, p)
-        return optax.apply_updates(p, u), o
+    # The update and the floor's pass donate what they overwrite, as the step does: without it each
+    # call also allocates (and page-faults) a fresh params-sized tree, which is no part of the update.
+    update = jax.jit(lambda p, o, g: (lambda u, o: (optax.apply_updates(p, u), o))(*step.tx.update(g, o, p)),
+                     donate_argnums=(0, 1))
+    one_pass = jax.jit(lambda x: jax.tree.map(lambda a: a * 1.0001 + 1e-6, x), donate_argnums=0)  # 1 read + 1 write
+    live = {"update": (jax.tree.map(jnp.copy, params), opt_state), "pass": jax.tree.map(jnp.copy, params)}
 
-    one_pass = jax.jit(lambda x: jax.tree.map(lambda a: a * 1.0001 + 1e-6, x))  # 1 read + 1 write per param
+    def run_update():
+        live["update"] = update(*live["update"], grads)
+        return live["update"]
+
+    def run_pass():
+        live["pass"] = one_pass(live["pass"])
+        return live["pass"]
+
     calls = {"forward": lambda: forward(params), "forward+backward": lambda: fwd_bwd(params),
-             "optimizer update": lambda: update(grads, opt_state, params), "one pass": lambda: one_pass(params)}
+             "optimizer update": run_update, "one pass": run_pass}
     for fn in calls.values():
         jax.block_until_ready(fn())
     return calls
