@@ -72,21 +72,21 @@ def reference_adamw(learning_rate: optax.Schedule, *, b1: float, b2: float, eps:
 
 def fused_adamw(learning_rate: optax.Schedule, *, b1: float, b2: float, eps: float, weight_decay: float,
                 clip_norm: float = 0.0) -> optax.GradientTransformation:
-    """``reference_adamw`` with its update written as one elementwise pass per parameter.
+    """``reference_adamw`` with its update written as one elementwise function per parameter.
 
     Why own these lines: composed, optax's ``clip_by_global_norm`` then ``adamw`` materialise the
-    clipped gradients and each stage's updates between transformations, and XLA:CPU does not fuse
-    them back; at the official dims (63M float32 parameters) that composition took 190-230 ms an
-    update where AdamW's seven unavoidable array passes cost about 46 ms (benchmarks/optimizer.py).
-    Here every parameter is read once with its gradient and moments, and the new moments and the
-    update are computed from the same registers.
+    clipped gradients between transformations, and XLA:CPU schedules the chain badly: over the
+    official dims' 63M float32 parameters it took 131-190 ms an update against 71 ms here (and on
+    the small config's step, 49 against 27.5 ms; docs/performance.md). XLA:CPU still compiles this
+    into three loop fusions per parameter (new mu, new nu, new params: ten array passes where
+    AdamW needs seven), as it emits no multi-output loop fusion.
 
     The state is ``reference_adamw``'s own (``init`` is its init), so checkpoints written with either
     restore into the other and ``applied_learning_rate`` reads both. The arithmetic is optax's,
     operation for operation (float32 hyperparameters, the same bias corrections and order), so
     without clipping the result is bit-identical; with clipping the gradient is scaled by
-    ``clip / norm`` instead of ``select(norm < clip, g, g / norm * clip)``, which differs from
-    optax by at most one rounding of the clipped gradient when the clip is active.
+    ``min(1, clip / norm)`` instead of ``select(norm < clip, g, g / norm * clip)``, which agrees
+    with optax to a rounding.
     """
     reference = reference_adamw(learning_rate, b1=b1, b2=b2, eps=eps, weight_decay=weight_decay,
                                 clip_norm=clip_norm)
@@ -102,11 +102,7 @@ def fused_adamw(learning_rate: optax.Schedule, *, b1: float, b2: float, eps: flo
         beta1, beta2, epsilon, decay = hp["b1"], hp["b2"], hp["eps"], hp["weight_decay"]
         step_size = -hp["learning_rate"]
         correction1, correction2 = 1 - beta1 ** count, 1 - beta2 ** count
-        if clip_norm > 0:
-            norm = optax.tree.norm(grads)
-            factor = jnp.where(norm < clip_norm, 1.0, clip_norm / jnp.where(norm < clip_norm, 1.0, norm))
-        else:
-            factor = None
+        factor = jnp.minimum(1.0, clip_norm / optax.tree.norm(grads)) if clip_norm > 0 else None  # norm 0: 1
 
         def leaf(g, m, v, p):
             if factor is not None:
