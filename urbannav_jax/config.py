@@ -245,6 +245,11 @@ class TrainConfig:
     # "bf16": bfloat16 compute (model.dtype=bfloat16 follows), float32 params, optimizer state, loss
     # and metrics; "f32": float32 throughout. Setting either key sets both; contradicting them is an error.
     precision: Literal["f32", "bf16"] = "f32"
+    # which ops XLA:CPU hands to YNNPACK in the train step: "default" (XLA's choice: dots and
+    # reductions), or "dots" (its reductions cost a fixed overhead per call that dominates a step of
+    # small tensors: the small config's step 21 -> 16.4 ms, the official dims' 262 -> 283 ms;
+    # docs/performance.md). Speed only, up to float rounding; ignored off the CPU
+    cpu_fusions: Literal["default", "dots"] = field(default="default", metadata=_RESUMABLE)
     controls: tuple[Control, ...] = field(default=(), metadata=_RESUMABLE)  # the main job also trains these
     progress: bool = field(default=True, metadata=_RESUMABLE)
     # devices of the mesh's "fsdp" axis: params and Adam moments are sharded over them, the batch over

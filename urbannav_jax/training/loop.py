@@ -153,20 +153,16 @@ def compile_train_step(cfg: Config, tx, mesh, state: TrainState, example: Batch,
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
         return step_fn.lower(state, distributed.to_global(example, data_sharding), key,
                              jax.ShapeDtypeStruct((), jnp.bool_, sharding=repl)).compile(
-            compiler_options=step_compiler_options())
+            compiler_options=step_compiler_options(cfg))
 
 
-# XLA:CPU hands dots, reductions and (optionally) elementwise ops to YNNPACK. Its dots are the
-# fast ones at every size measured, but its reductions (the norms of LayerNorm and BatchNorm, the
-# gradient norm) cost a fixed overhead per call that dominates the small config's step: 27.5 ms a
-# step with them, 21.5 ms with dots only, and no measurable change at the official dims
-# (benchmarks/train_step.py, docs/performance.md).
-CPU_STEP_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT"}
+# ``train.cpu_fusions``: which ops XLA:CPU hands to YNNPACK (docs/performance.md).
+CPU_FUSIONS = {"default": {}, "dots": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT"}}
 
 
-def step_compiler_options() -> dict[str, str]:
-    """XLA options the train step is compiled with on this backend (none off the CPU)."""
-    return dict(CPU_STEP_OPTIONS) if jax.default_backend() == "cpu" else {}
+def step_compiler_options(cfg: Config) -> dict[str, str]:
+    """XLA options the train step is compiled with (none off the CPU)."""
+    return dict(CPU_FUSIONS[cfg.train.cpu_fusions]) if jax.default_backend() == "cpu" else {}
 
 
 # ----------------------------------------------------------------------------- the program

@@ -232,7 +232,7 @@ def compile_sweep_step(cfg: config_lib.Config, tx, mesh, states, example, keys, 
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
         return fn.lower(states, distributed.to_global(example, data_sh), keys,
                         jax.ShapeDtypeStruct((), jnp.bool_, sharding=repl), weights).compile(
-            compiler_options=loop.step_compiler_options())
+            compiler_options=loop.step_compiler_options(cfg))
 
 
 class _MemberLogs:
