@@ -75,9 +75,10 @@ def fused_adamw(learning_rate: optax.Schedule, *, b1: float, b2: float, eps: flo
     """``reference_adamw`` with its update written as one elementwise function per parameter.
 
     Why own these lines: composed, optax's ``clip_by_global_norm`` then ``adamw`` materialise the
-    clipped gradients between transformations, and XLA:CPU schedules the chain badly: over the
-    official dims' 63M float32 parameters it took 131-190 ms an update against 71 ms here (and on
-    the small config's step, 49 against 27.5 ms; docs/performance.md). XLA:CPU still compiles this
+    clipped gradients between transformations, and XLA:CPU schedules the chain badly when the
+    cores are contended: over the official dims' 63M float32 parameters it took 131-190 ms an
+    update against 71 ms here, and the small config's step 49 against 27.5 ms (on a quiet machine
+    the two were even; docs/performance.md). XLA:CPU still compiles this
     into three loop fusions per parameter (new mu, new nu, new params: ten array passes where
     AdamW needs seven), as it emits no multi-output loop fusion.
 
