@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from urbannav_jax import config as config_lib
@@ -68,17 +67,17 @@ def main(argv: list[str] | None = None) -> None:
     sharding = distributed.batch_sharded(mesh)
     best = {k: float("inf") for k in steps}
     worst = {k: 0.0 for k in steps}
-    key, diag = jax.random.key(1), jnp.asarray(False)
+    key = jax.random.key(1)
     for _ in range(args.repeats):
         for name, entry in steps.items():
             step, state, batch, _ = entry
             with loop.one_off_setup():
                 batches = [distributed.to_global(batch, sharding) for _ in range(args.iters + 1)]
-                state, m = step(state, batches[0], key, diag)  # warm
+                state, m = step(state, batches[0], key)  # warm
                 jax.block_until_ready(m)
                 t = time.perf_counter()
                 for i in range(args.iters):
-                    state, m = step(state, batches[i + 1], key, diag)
+                    state, m = step(state, batches[i + 1], key)
                 jax.block_until_ready((state, m))
                 dt = (time.perf_counter() - t) / args.iters
             entry[1] = state

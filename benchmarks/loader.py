@@ -92,8 +92,7 @@ def loop_window(it, step: step_bench.OurStep, steps: int) -> float:
     t0 = time.perf_counter()
     state = step.state
     for _ in range(steps):
-        state, metrics = step.compiled(state, distributed.to_global(next(it), step.data_sharding), step.key,
-                                       step.quiet)
+        state, metrics = step.compiled(state, distributed.to_global(next(it), step.data_sharding), step.key)
     jax.block_until_ready((state, metrics))
     step.state = state
     return steps * step.batch / (time.perf_counter() - t0)

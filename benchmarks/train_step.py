@@ -86,10 +86,12 @@ def random_batch(b: int, d_v: int, d_t: int, *, image: bool, seed: int = 0) -> B
     )
 
 
-def make_config(fusion: str, dims: str, batch: int, precision: str) -> config_lib.Config:
+def make_config(fusion: str, dims: str, batch: int, precision: str, cpu_fusions: str | None = None
+                ) -> config_lib.Config:
     model, _, _ = DIMS[dims]
     overrides = [f"model.{k}={v}" for k, v in model.items()]
     overrides += [f"train.batch_size={batch}", f"train.precision={precision}"]
+    overrides += [f"train.cpu_fusions={cpu_fusions}"] if cpu_fusions else []
     if dims == "main":  # the main job's own model: its fusion is the config's
         return config_lib.load_config(MAIN_CONFIG, overrides)
     return config_lib.load_config(None, overrides + [f"model.fusion={fusion}"])
@@ -109,7 +111,6 @@ class OurStep:
     state: Any
     host_batch: Batch
     key: jax.Array
-    quiet: jax.Array
     data_sharding: Any
     compile_s: float
     flops: float
@@ -122,7 +123,7 @@ class OurStep:
         t0 = time.perf_counter()
         state = self.state
         for b in batches:
-            state, metrics = self.compiled(state, b, self.key, self.quiet)
+            state, metrics = self.compiled(state, b, self.key)
         jax.block_until_ready((state, metrics))
         self.state = state
         return time.perf_counter() - t0
@@ -135,22 +136,22 @@ def step_flops(compiled) -> float:
     return float(cost.get("flops", float("nan"))) if cost else float("nan")
 
 
-def build_ours(fusion: str, dims: str, batch: int, precision: str, feature_dims: tuple[int, int] | None = None
-               ) -> OurStep:
-    """The training program's step for these dims; ``feature_dims`` (D_v, D_t) replaces the dims' own."""
-    cfg = make_config(fusion, dims, batch, precision)
+def build_ours(fusion: str, dims: str, batch: int, precision: str, feature_dims: tuple[int, int] | None = None,
+               cpu_fusions: str | None = None) -> OurStep:
+    """The training program's step for these dims; ``feature_dims`` (D_v, D_t) replaces the dims' own,
+    ``cpu_fusions`` the config's ``train.cpu_fusions``."""
+    cfg = make_config(fusion, dims, batch, precision, cpu_fusions)
     d_v, d_t = feature_dims or DIMS[dims][1:]
     host = random_batch(batch, d_v, d_t, image=policy.reads_pixels(cfg.model))
     mesh = distributed.make_mesh(fsdp=cfg.train.fsdp)
-    repl, data_sharding = distributed.replicated(mesh), distributed.batch_sharded(mesh)
+    data_sharding = distributed.batch_sharded(mesh)
     tx = optim.make_optimizer(cfg.optim, 10_000)
     state = loop.init_train_state(jax.random.key(0), host, cfg.model, tx, mesh)  # as train_and_evaluate does
     key = jax.random.key(1)
     t0 = time.perf_counter()
     compiled = loop.compile_train_step(cfg, tx, mesh, state, host, key)
     compile_s = time.perf_counter() - t0
-    quiet = jax.device_put(jnp.asarray(False), repl)  # a step between log boundaries, as most steps are
-    step = OurStep(f"jax {precision}", cfg, batch, compiled, state, host, key, quiet, data_sharding, compile_s,
+    step = OurStep(f"jax {precision}", cfg, batch, compiled, state, host, key, data_sharding, compile_s,
                    step_flops(compiled), policy.count_params(state.params), tx)
     step.window(2)  # warm-up
     return step
@@ -321,6 +322,8 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--fusion", default="mlp", choices=FUSIONS)
     ap.add_argument("--dims", default="official", choices=list(DIMS))
+    ap.add_argument("--cpu-fusions", choices=sorted(loop.CPU_FUSIONS),
+                    help="train.cpu_fusions for the step (default: the config's own; the main job's is dots)")
     ap.add_argument("--batch", type=int, nargs="+", default=[16, 64])
     ap.add_argument("--precision", nargs="+", default=["f32", "bf16"], choices=["f32", "bf16"])
     ap.add_argument("--iters", type=int, default=5, help="steps per timed round")
@@ -339,7 +342,7 @@ def main(argv: list[str] | None = None) -> None:
     cases = []
     for b in args.batch:
         for prec in args.precision:
-            ours = build_ours(args.fusion, args.dims, b, prec)
+            ours = build_ours(args.fusion, args.dims, b, prec, cpu_fusions=args.cpu_fusions)
             theirs = build_torch(args.fusion, args.dims, b, prec) if args.torch else None
             parts = breakdown_calls(ours) if args.breakdown else {}
             cases.append((ours, theirs, parts, {"ours": [], "theirs": [], **{k: [] for k in parts}}))

@@ -26,7 +26,6 @@ train:
   eval_every: 1000
   log_every: 100
   controls: [text_blind]
-  cpu_fusions: dots  # YNNPACK's reductions dominate a step this small: 21 -> 16.4 ms (docs/performance.md)
 eval:
   batch_size: 256
   samples_per_goal: 4  # ~1,600 test_unseen samples: enough to separate the text-blind control

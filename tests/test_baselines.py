@@ -66,7 +66,7 @@ def test_one_train_step(name):
         before = jax.tree.map(np.array, state.params)
         step = loop.compile_train_step(cfg, tx, mesh, state, batch, jax.random.key(1))
         new_state, metrics = step(state, distributed.to_global(batch, distributed.batch_sharded(mesh)),
-                                  jax.random.key(1), jnp.asarray(True))
+                                  jax.random.key(1))
         metrics = jax.device_get(metrics)
         after = jax.tree.map(np.array, new_state.params)
     assert math.isfinite(float(metrics["loss"])) and float(metrics["grad_norm"]) > 0

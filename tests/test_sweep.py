@@ -161,10 +161,9 @@ def test_the_vmapped_step_is_the_train_step_per_member():
     stacked_keys = jax.random.wrap_key_data(jnp.stack([jax.random.key_data(k) for k in keys]))
     state = jax.device_put(sweep.stacked(states))
     compiled = sweep.compile_sweep_step(cfg, tx, mesh, state, batch, stacked_keys, stacked_w)
-    report = jnp.asarray(True)
     alone = jax.jit(functools.partial(loop.train_step, cfg=cfg, tx=tx))
     for _ in range(3):
-        state, m = compiled(state, jax.device_put(golden_batch()), stacked_keys, report, stacked_w)
+        state, m = compiled(state, jax.device_put(golden_batch()), stacked_keys, stacked_w)
         for i in range(2):
             states[i], mi = alone(states[i], batch, keys[i], weights=weights[i])
             for k in mi:  # the norms see the gradient-free biases' +-lr updates (GRADIENT_FREE)

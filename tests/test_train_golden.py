@@ -53,6 +53,8 @@ def _setup(*extra, total_steps=100):
 def test_golden_single_step():
     step, state, batch, key = _setup()
     new_state, metrics = step(state, batch, key)
+    # the norms as the loop takes them on a logged step
+    metrics = {**metrics, **jax.jit(loop.update_and_param_norms)(new_state.params, state.params)}
     got = {k: float(v) for k, v in jax.device_get(metrics).items()}
     for name, want in GOLDEN.items():
         # Adam's first update is lr * g / (|g| + eps) per element: for the few gradients within a few
@@ -203,7 +205,6 @@ def test_the_text_blind_control_runs_the_policys_program_on_zeroed_text():
     with loop.one_off_setup():
         a, b = (loop.init_train_state(jax.random.key(0), batch, cfg.model, tx, mesh) for _ in range(2))
         key = jax.random.key(1)
-        quiet = jax.device_put(np.asarray(False), distributed.replicated(mesh))
     policy_step = loop.compile_train_step(cfg, tx, mesh, a, batch, key, text_blind=False)
     shared = loop.compile_train_step(blind_cfg, tx, mesh, a, batch, key, text_blind=False)
     assert shared is policy_step  # one compile for the policy and its control
@@ -211,7 +212,7 @@ def test_the_text_blind_control_runs_the_policys_program_on_zeroed_text():
     assert in_program is not policy_step
     zeroed = batch._replace(text=np.zeros_like(batch.text))
     for _ in range(3):
-        a, ma = shared(a, distributed.to_global(zeroed, distributed.batch_sharded(mesh)), key, quiet)
-        b, mb = in_program(b, distributed.to_global(batch, distributed.batch_sharded(mesh)), key, quiet)
+        a, ma = shared(a, distributed.to_global(zeroed, distributed.batch_sharded(mesh)), key)
+        b, mb = in_program(b, distributed.to_global(batch, distributed.batch_sharded(mesh)), key)
     for x, y in zip(jax.tree.leaves(jax.device_get((a, ma))), jax.tree.leaves(jax.device_get((b, mb)))):
         np.testing.assert_array_equal(x, y)

@@ -97,15 +97,12 @@ def init_train_state(key: jax.Array, example: Batch, model_cfg: ModelConfig, tx,
     return init(np.asarray(jax.random.key_data(key)), example)
 
 
-def train_step(state: TrainState, batch: Batch, key: jax.Array, diagnostics: jax.Array | bool = True, *,
+def train_step(state: TrainState, batch: Batch, key: jax.Array, *,
                cfg: Config, tx, weights: dict[str, jax.Array] | None = None,
                text_blind: bool | None = None) -> tuple[TrainState, dict]:
-    """One update. Metrics: the loss and its terms, the global norms of the gradient, the update
-    and the new params, and ``lr``, the learning rate this update applied (``schedule(step)``).
-
-    ``diagnostics`` (a traced bool) gates the update and param norms, which are 0 when it is
-    false: two more passes over every parameter cost a third of the small config's step on
-    XLA:CPU, so the loop asks for them only at log boundaries and before checkpoints.
+    """One update. Metrics: the loss and its terms, the gradient's global norm, and ``lr``, the
+    learning rate this update applied (``schedule(step)``). The update and param norms are
+    ``update_and_param_norms``, which the loop takes on the steps it logs.
 
     ``weights`` ({term: scalar}, see ``losses.compute_losses``) replaces ``cfg.loss``'s term
     weights with traced values, so a loss-weight sweep vmaps this very step over them; None
@@ -130,14 +127,7 @@ def train_step(state: TrainState, batch: Batch, key: jax.Array, diagnostics: jax
     with jax.named_scope("optimizer"):
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-    # The update norm is taken from new - old params, not from ``updates``: an operand of the cond
-    # would be materialised, a full extra write and read of every parameter; this way XLA fuses
-    # the update into the parameter write. They differ by float rounding only.
-    norms = lambda new, old: (optax.tree.norm(jax.tree.map(jnp.subtract, new, old)), optax.tree.norm(new))  # noqa: E731
-    zeros = lambda new, old: (jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32))  # noqa: E731
-    update_norm, param_norm = jax.lax.cond(diagnostics, norms, zeros, params, state.params)
-    metrics = {"loss": total, **terms, "grad_norm": optax.tree.norm(grads),
-               "update_norm": update_norm, "param_norm": param_norm}
+    metrics = {"loss": total, **terms, "grad_norm": optax.tree.norm(grads)}
     lr = optim.applied_learning_rate(opt_state)  # the new state records the rate it just used
     if lr is not None:
         metrics["lr"] = lr
@@ -158,7 +148,7 @@ def compile_train_step(cfg: Config, tx, mesh, state: TrainState, example: Batch,
     state_sharding = jax.tree.map(lambda a: a.sharding, state)
     step_fn = jax.jit(
         functools.partial(train_step, cfg=cfg, tx=tx, text_blind=text_blind),
-        in_shardings=(state_sharding, data_sharding, repl, repl),
+        in_shardings=(state_sharding, data_sharding, repl),
         out_shardings=(state_sharding, repl),
         donate_argnums=(0, 1),
     )
@@ -166,10 +156,26 @@ def compile_train_step(cfg: Config, tx, mesh, state: TrainState, example: Batch,
         # The float16 feature buffers of a batch match no output; donating them still frees
         # them as soon as the step has read them, which is the point.
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
-        lowered = step_fn.lower(state, distributed.to_global(example, data_sharding), key,
-                                jax.ShapeDtypeStruct((), jnp.bool_, sharding=repl))
+        lowered = step_fn.lower(state, distributed.to_global(example, data_sharding), key)
         options = step_compiler_options(cfg)
         return _compile_once(lowered, options, mesh)
+
+
+def update_and_param_norms(new_params, old_params) -> dict[str, jax.Array]:
+    """The global norms of one update (new - old params) and of the new params."""
+    return {"update_norm": optax.tree.norm(jax.tree.map(jnp.subtract, new_params, old_params)),
+            "param_norm": optax.tree.norm(new_params)}
+
+
+# Outside the step, on logged steps only: inside it, even gated by a traced ``lax.cond``, they cost
+# the main job's step 15 of 38 ms under XLA:CPU's default fusions (and 13 ms of mlp's 427 ms at
+# official dims, batch 16). The old params are a copy taken before the step, which donates them.
+_norms = jax.jit(update_and_param_norms)
+
+
+def snapshot(tree):
+    """A copy of ``tree`` in its own buffers, same shardings: it outlives a step that donates the original."""
+    return jax.device_put(tree, may_alias=False)
 
 
 _COMPILED: dict[tuple, Any] = {}  # (StableHLO digest, options, devices) -> executable
@@ -265,6 +271,13 @@ def check_run_dir(cfg: Config) -> run_files.RunDir:
     return run
 
 
+def window_summary(records: list[dict]) -> dict[str, float]:
+    """One log record for a window of steps: the mean of each metric, the last step's value of a
+    state or schedule (``LAST_VALUE_METRICS``). The norms only the logged step has are its own."""
+    return {k: records[-1][k] if k in LAST_VALUE_METRICS else float(np.mean([r[k] for r in records if k in r]))
+            for k in records[-1]}
+
+
 def _check_finite(records: list[dict], first_step: int) -> None:
     for i, rec in enumerate(records):
         bad = {k: v for k, v in rec.items() if not math.isfinite(v)}
@@ -303,9 +316,7 @@ class _TrainLog:
         now = time.perf_counter()
         rate = (step - self._step) * self.batch_size / max(now - self._t, 1e-9)
         self._t, self._step = now, step
-        summary = {k: records[-1][k] if k in LAST_VALUE_METRICS else float(np.mean([r[k] for r in records]))
-                   for k in records[0]}
-        self.run.log({"step": step, "split": "train", **summary, "samples_per_s": rate})
+        self.run.log({"step": step, "split": "train", **window_summary(records), "samples_per_s": rate})
         self.bar.update(len(records))
         self.bar.set_postfix(loss=f"{records[-1]['loss']:.3f}", samples_s=f"{rate:,.0f}")
 
@@ -344,7 +355,7 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     data = open_datasets(cfg)
     mesh = distributed.make_mesh(fsdp=cfg.train.fsdp)
     local_batch = distributed.check_batch_size(cfg.train.batch_size, mesh)
-    repl, data_sharding = distributed.replicated(mesh), distributed.batch_sharded(mesh)
+    data_sharding = distributed.batch_sharded(mesh)
 
     train_ds = pipeline.train_dataset(
         data.train, cfg.sampler, seed=data_seed(cfg), batch_size=local_batch,
@@ -389,9 +400,6 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
         return res
 
     end = min(steps, cfg.train.stop_after) if cfg.train.stop_after > 0 else steps
-    with one_off_setup():  # placed once, so the loop sends the step no host scalar
-        quiet, report = (jax.device_put(jnp.asarray(v), repl) for v in (False, True))
-
     def reported(done: int) -> bool:  # a step whose metrics are logged or checked before a save
         return (done % cfg.train.log_every == 0 or done == end
                 or bool(cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0))
@@ -409,7 +417,10 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
                         host = host._replace(text=np.zeros_like(host.text))
                     batch = distributed.to_global(host, data_sharding)
                 with profiling.annotate("step"):
-                    state, m = compiled(state, batch, step_key, report if reported(done) else quiet)
+                    before = snapshot(state.params) if reported(done) else None
+                    state, m = compiled(state, batch, step_key)
+                    if before is not None:
+                        m = {**m, **_norms(state.params, before)}
                 profiler.after_step(done, state)
                 log.pending.append(m)
                 if done % cfg.train.log_every == 0 or done == end:

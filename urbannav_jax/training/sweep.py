@@ -219,20 +219,22 @@ def member_slice(tree, i: int):
 
 def compile_sweep_step(cfg: config_lib.Config, tx, mesh, states, example, keys, weights):
     """``loop.train_step`` vmapped over (state, key, weights), one shared batch; state and batch donated."""
-    members, data_sh, repl = NamedSharding(mesh, P("sweep")), NamedSharding(mesh, P("data")), NamedSharding(mesh, P())
+    members, data_sh = NamedSharding(mesh, P("sweep")), NamedSharding(mesh, P("data"))
     step = functools.partial(loop.train_step, cfg=cfg, tx=tx)
 
-    def sweep_step(states, batch, keys, diagnostics, weights):
-        one = lambda s, k, w: step(s, batch, k, diagnostics, weights=w)  # noqa: E731
+    def sweep_step(states, batch, keys, weights):
+        one = lambda s, k, w: step(s, batch, k, weights=w)  # noqa: E731
         return jax.vmap(one, spmd_axis_name="sweep")(states, keys, weights)
 
-    fn = jax.jit(sweep_step, in_shardings=(members, data_sh, members, repl, members),
+    fn = jax.jit(sweep_step, in_shardings=(members, data_sh, members, members),
                  out_shardings=(members, members), donate_argnums=(0, 1))
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
-        return fn.lower(states, distributed.to_global(example, data_sh), keys,
-                        jax.ShapeDtypeStruct((), jnp.bool_, sharding=repl), weights).compile(
+        return fn.lower(states, distributed.to_global(example, data_sh), keys, weights).compile(
             compiler_options=loop.step_compiler_options(cfg))
+
+
+_member_norms = jax.jit(jax.vmap(loop.update_and_param_norms))  # per member, on logged steps
 
 
 class _MemberLogs:
@@ -258,9 +260,7 @@ class _MemberLogs:
             for j, rec in enumerate(records):
                 if i not in self.diverged and not all(math.isfinite(v) for v in rec.values()):
                     self.diverged[i] = first + j
-            summary = {k: records[-1][k] if k in loop.LAST_VALUE_METRICS else float(np.mean([r[k] for r in records]))
-                       for k in records[0]}
-            run.log({"step": step, "split": "train", **summary, "samples_per_s": rate})
+            run.log({"step": step, "split": "train", **loop.window_summary(records), "samples_per_s": rate})
 
 
 class Trained(NamedTuple):
@@ -278,8 +278,7 @@ def train_members(base: config_lib.Config, members: list[Member], data, *, progr
     cfg = members[0].cfg  # every member shares all but its weights and seed
     t0 = time.perf_counter()
     mesh = sweep_mesh(len(members), cfg.train.batch_size)
-    member_sh, data_sh, repl = (NamedSharding(mesh, P("sweep")), NamedSharding(mesh, P("data")),
-                                NamedSharding(mesh, P()))
+    member_sh, data_sh = NamedSharding(mesh, P("sweep")), NamedSharding(mesh, P("data"))
     local_batch = cfg.train.batch_size // jax.process_count()
     # The same stream as loop.train_and_evaluate builds for any one member's config.
     train_ds = pipeline.train_dataset(
@@ -306,7 +305,6 @@ def train_members(base: config_lib.Config, members: list[Member], data, *, progr
         weights = {t: jnp.asarray([losses.loss_weights(m.cfg.loss)[t] for m in members], jnp.float32)
                    for t in losses.loss_weights(cfg.loss)}
         weights = jax.device_put(weights, member_sh)
-        quiet, report = (jax.device_put(jnp.asarray(v), repl) for v in (False, True))
     del states
     t_init = time.perf_counter()
     compiled = compile_sweep_step(cfg, tx, mesh, state, example, keys, weights)
@@ -321,7 +319,10 @@ def train_members(base: config_lib.Config, members: list[Member], data, *, progr
             done = step + 1
             boundary = done % cfg.train.log_every == 0 or done == steps
             batch = distributed.to_global(next(iterator), data_sh)
-            state, m = compiled(state, batch, keys, report if boundary else quiet, weights)
+            before = loop.snapshot(state.params) if boundary else None
+            state, m = compiled(state, batch, keys, weights)
+            if before is not None:
+                m = {**m, **_member_norms(state.params, before)}
             logs.pending.append(m)
             if boundary:
                 logs.flush(done)
