@@ -105,6 +105,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--fusion", default="mlp", choices=step_bench.FUSIONS)
     ap.add_argument("--dims", default="official", choices=list(step_bench.DIMS))
     ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--cpu-fusions", choices=["default", "dots"], help="train.cpu_fusions (default: the config's)")
     ap.add_argument("--precision", default="bf16", choices=["f32", "bf16"])
     ap.add_argument("--workers", type=int, nargs="+", default=[0], help="Grain multiprocessing workers")
     ap.add_argument("--steps", type=int, default=20, help="steps (batches) per timed window")
@@ -127,7 +128,8 @@ def main(argv: list[str] | None = None) -> None:
         store, sampler = FeatureStore.open(store_path), SamplerConfig()
         print(f"{store_path}: {len(pipeline.GoalSource(store, sampler))} usable goals, D_v {store.d_v}, "
               f"D_t {store.d_t}; loadavg {load_before}")
-        step = step_bench.build_ours(args.fusion, args.dims, args.batch, args.precision, (store.d_v, store.d_t))
+        step = step_bench.build_ours(args.fusion, args.dims, args.batch, args.precision, (store.d_v, store.d_t),
+                                     cpu_fusions=args.cpu_fusions)
         rows = []
         for workers in args.workers:
             it = iter(pipeline.train_dataset(store, sampler, seed=0, batch_size=args.batch, num_workers=workers))
