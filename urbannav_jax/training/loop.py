@@ -175,7 +175,9 @@ _norms = jax.jit(update_and_param_norms)
 
 def snapshot(tree):
     """A copy of ``tree`` in its own buffers, same shardings: it outlives a step that donates the original."""
-    return jax.device_put(tree, may_alias=False)
+    # Each leaf to its own sharding: ``device=None`` means the default device, which a multi-process
+    # array (not fully addressable) cannot be put on.
+    return jax.tree.map(lambda x: jax.device_put(x, x.sharding, may_alias=False), tree)
 
 
 _COMPILED: dict[tuple, Any] = {}  # (StableHLO digest, options, devices) -> executable
