@@ -167,9 +167,9 @@ def update_and_param_norms(new_params, old_params) -> dict[str, jax.Array]:
             "param_norm": optax.tree.norm(new_params)}
 
 
-# Outside the step, on logged steps only: inside it, even gated by a traced ``lax.cond``, they cost
-# the main job's step 15 of 38 ms under XLA:CPU's default fusions (and 13 ms of mlp's 427 ms at
-# official dims, batch 16). The old params are a copy taken before the step, which donates them.
+# Outside the step, on logged steps only: inside it, even behind a traced ``lax.cond`` that is
+# false, they took the main model's step from 21-27 to 36-41 ms under XLA:CPU's default fusions
+# (docs/performance.md). The old params are a copy taken before the step, which donates them.
 _norms = jax.jit(update_and_param_norms)
 
 
