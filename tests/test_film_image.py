@@ -187,3 +187,28 @@ def test_resize_matches_torch_antialiased_bilinear():
     theirs = torch.nn.functional.interpolate(x, size=(40, 40), mode="bilinear", antialias=True, align_corners=False)
     ours = film_image.normalise_pixels(jnp.asarray(img), 40)
     np.testing.assert_allclose(ours, theirs.permute(0, 2, 3, 1).numpy(), atol=1e-5)
+
+
+@pytest.mark.parametrize("k,stride,padding,size", [(5, 2, 2, 15), (3, 2, 1, 8), (3, 2, 1, 7), (3, 2, 1, 4),
+                                                    (1, 1, 0, 6), (3, 1, 1, 6)])
+def test_conv2d_matches_xla_convolution_and_its_gradients(k, stride, padding, size):
+    """Each of conv2d's forms (patches and a dot, a plain dot, XLA's conv) is the same convolution,
+    forward and in both gradients, at odd and even sizes, the authors' strides and paddings."""
+    rng = np.random.default_rng(k * 100 + size)
+    x = jnp.asarray(rng.normal(size=(2, size, size, 5)).astype(np.float32))
+    w = jnp.asarray(rng.normal(size=(k, k, 5, 7)).astype(np.float32))
+
+    def reference(x, w):
+        return jax.lax.conv_general_dilated(x, w, (stride, stride), [(padding, padding)] * 2,
+                                            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                            precision=jax.lax.Precision.HIGHEST)
+
+    ours = film_image.conv2d(x, w, stride, padding)
+    ref = reference(x, w)
+    assert ours.shape == ref.shape and ours.dtype == jnp.float32
+    np.testing.assert_allclose(ours, ref, rtol=1e-5, atol=1e-4)
+    probe = jnp.asarray(rng.normal(size=ref.shape).astype(np.float32))
+    g_ours = jax.grad(lambda x, w: jnp.sum(film_image.conv2d(x, w, stride, padding) * probe), (0, 1))(x, w)
+    g_ref = jax.grad(lambda x, w: jnp.sum(reference(x, w) * probe), (0, 1))(x, w)
+    for a, b in zip(g_ours, g_ref):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)

@@ -102,11 +102,47 @@ class Conv2d(nn.Module):
         init = symmetric_uniform(1.0 / math.sqrt(c * k * k))
         kernel = self.param("kernel", init, (k, k, c, self.features), jnp.float32)
         bias = self.param("bias", init, (self.features,), jnp.float32)
-        y = jax.lax.conv_general_dilated(
-            x_BxHxWxC.astype(self.dtype), kernel.astype(self.dtype), (self.stride, self.stride),
-            [(self.padding, self.padding)] * 2, dimension_numbers=("NHWC", "HWIO", "NHWC"),
-            preferred_element_type=jnp.float32)
+        y = conv2d(x_BxHxWxC.astype(self.dtype), kernel.astype(self.dtype), self.stride, self.padding)
         return (y + bias.reshape(1, 1, 1, -1)).astype(self.dtype)
+
+
+def conv2d(x_BxHxWxC: jax.Array, kernel_KxKxCxO: jax.Array, stride: int, padding: int) -> jax.Array:
+    """A zero-padded square convolution, float32-accumulated, in the form XLA:CPU trains fastest.
+
+    XLA:CPU's own convolution is fast forward and for stride 1, but its gradients of a strided
+    convolution are not: at the authors' widths the last widening conv's input gradient
+    (4 x 4 -> 2 x 2, 1024 channels) took 1.6 s a batch of 16, the stem's first two convs' ~0.3
+    and ~0.8 s (forward and both gradients). As explicit patches and one dot their gradients
+    are two dots and the patches' transpose: 29 ms, 0.14-0.19 s and 0.48-0.64 s
+    (docs/performance.md). A 1 x 1 convolution is a plain dot. Stride 1 with a wider kernel
+    keeps XLA's convolution, which beats the patches there (0.05 s against 0.09-0.11 s for a
+    3 x 3 at 28 x 28 x 128).
+    """
+    k, out = kernel_KxKxCxO.shape[0], kernel_KxKxCxO.shape[-1]
+    if k == 1 and stride == 1 and padding == 0:
+        return jnp.einsum("bhwc,cd->bhwd", x_BxHxWxC, kernel_KxKxCxO[0, 0], preferred_element_type=jnp.float32)
+    if stride == 1:
+        return jax.lax.conv_general_dilated(
+            x_BxHxWxC, kernel_KxKxCxO, (1, 1), [(padding, padding)] * 2,
+            dimension_numbers=("NHWC", "HWIO", "NHWC"), preferred_element_type=jnp.float32)
+    patches = conv_patches(x_BxHxWxC, k, stride, padding)
+    b, ho, wo, kkc = patches.shape
+    y = jnp.dot(patches.reshape(b * ho * wo, kkc), kernel_KxKxCxO.reshape(kkc, out),
+                preferred_element_type=jnp.float32)
+    return y.reshape(b, ho, wo, out)
+
+
+def conv_patches(x_BxHxWxC: jax.Array, k: int, stride: int, padding: int) -> jax.Array:
+    """(B, Ho, Wo, k * k * C): each output position's k x k input window, taps in the HWIO
+    kernel's row-major (row, column, channel) order, so that ``patches @ kernel.reshape(-1, O)``
+    is the convolution."""
+    b, h, w, c = x_BxHxWxC.shape
+    ho, wo = (h + 2 * padding - k) // stride + 1, (w + 2 * padding - k) // stride + 1
+    xp = jnp.pad(x_BxHxWxC, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    taps = [jax.lax.slice(xp, (0, i, j, 0), (b, i + stride * (ho - 1) + 1, j + stride * (wo - 1) + 1, c),
+                          (1, stride, stride, 1))
+            for i in range(k) for j in range(k)]
+    return jnp.concatenate(taps, axis=-1)
 
 
 class ConvNormStage(nn.Module):
