@@ -48,7 +48,7 @@ import optax
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from urbannav_jax import atomic  # noqa: E402
+from urbannav_jax import atomic, host_memory  # noqa: E402
 from urbannav_jax import config as config_lib  # noqa: E402
 from urbannav_jax.data.batch import Batch  # noqa: E402
 from urbannav_jax.models import policy  # noqa: E402
@@ -323,7 +323,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--fusion", default="mlp", choices=FUSIONS)
     ap.add_argument("--dims", default="official", choices=list(DIMS))
     ap.add_argument("--cpu-fusions", choices=sorted(loop.CPU_FUSIONS),
-                    help="train.cpu_fusions for the step (default: the config's own; the main job's is dots)")
+                    help="train.cpu_fusions for the step (default: the config's own)")
     ap.add_argument("--batch", type=int, nargs="+", default=[16, 64])
     ap.add_argument("--precision", nargs="+", default=["f32", "bf16"], choices=["f32", "bf16"])
     ap.add_argument("--iters", type=int, default=5, help="steps per timed round")
@@ -332,12 +332,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--torch", action="store_true", help="also time the authors' PyTorch step, alternating")
     ap.add_argument("--json", type=Path, help="write the results here (atomically)")
     ap.add_argument("--profile", type=Path, help="write a jax.profiler trace of each case's step here")
+    ap.add_argument("--system-malloc", action="store_true",
+                    help="keep glibc's allocator as it is; by default the benchmark re-executes itself with "
+                         "huge pages, as the training commands do (urbannav_jax/host_memory.py), both sides alike")
     args = ap.parse_args(argv)
+    if args.system_malloc:
+        os.environ[host_memory.OPT_OUT] = "1"
+    elif argv is None:
+        host_memory.reexec_with_huge_pages()
 
     load_before = loadavg()
     peak = peak_matmul_flops()
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {cpu_model()}, {os.cpu_count()} CPU cores; "
-          f"loadavg {load_before}")
+          f"loadavg {load_before}; GLIBC_TUNABLES={os.environ.get('GLIBC_TUNABLES', '')!r}")
     print(f"peak matmul (2048^3): f32 {peak['f32'] / 1e9:,.0f} GFLOP/s, bf16 {peak['bf16'] / 1e9:,.0f} GFLOP/s")
     cases = []
     for b in args.batch:
@@ -383,6 +390,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.json:
         payload = {"jax": jax.__version__, "cpu": cpu_model(), "cpu_cores": os.cpu_count(),
                    "loadavg_before": load_before, "loadavg_after": load_after, "peak_matmul_flop_s": peak,
+                   "glibc_tunables": os.environ.get("GLIBC_TUNABLES", ""),
                    "iters": args.iters, "repeats": args.repeats, "results": rows}
         atomic.write_text(args.json, json.dumps(payload, indent=2))
 

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from urbannav_jax import config as config_lib
-from urbannav_jax import errors
+from urbannav_jax import errors, host_memory
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "small.yaml"
 RUN_CONFIG = "config.yaml"
@@ -188,7 +188,14 @@ COMMANDS = {"train": train_main, "tables": tables_main, "extract": extract_main,
             "apply-review": _delegate("urbannav_jax.curate.review", "apply_main")}
 
 
+TRAINING_COMMANDS = ("train", "sweep")  # the processes whose steps allocate large buffers (host_memory.py)
+
+
 def main(argv: list[str] | None = None) -> None:
+    """``urbannav COMMAND ...``. Called with no ``argv`` it is this process's entry, and a training
+    command first re-executes itself with huge-page allocation (``host_memory``)."""
+    if argv is None and sys.argv[1:2] and sys.argv[1] in TRAINING_COMMANDS:
+        host_memory.reexec_with_huge_pages()
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] not in COMMANDS:
         print("usage: urbannav {" + ",".join(COMMANDS) + "} ... [--debug]", file=sys.stderr)
@@ -198,6 +205,7 @@ def main(argv: list[str] | None = None) -> None:
 
 def train_entry() -> None:
     """``python train.py``: the train command under the same error layer as ``urbannav``."""
+    host_memory.reexec_with_huge_pages()
     errors.run_command(train_main, sys.argv[1:])
 
 
