@@ -8,8 +8,8 @@ step (its first GroupNorm's input alone is 103 MB at batch 16), and a single ele
 over 103 MB took 48 ms fresh against 4 ms in place, 25,000 faults a call.
 ``glibc.malloc.hugetlb=1`` makes glibc ask for transparent huge pages on those mappings (the
 kernel's ``madvise`` mode, the usual default): 2 MiB a fault, the same pass 9 ms, the
-film_image step at batch 16 about 2.9 s -> 2.1 s (docs/performance.md). The main job's small
-tensors are unaffected.
+film_image step's forward and backward at batch 16 2.6-2.8 s -> 1.6-1.7 s (docs/performance.md).
+The main job's small tensors are unaffected.
 
 glibc reads its tunables only when a process starts, so the training commands re-execute
 themselves once with the tunable added. ``URBANNAV_SYSTEM_MALLOC=1`` keeps the allocator as
