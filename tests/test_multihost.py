@@ -10,6 +10,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -102,15 +103,30 @@ def _free_port() -> int:
 
 
 def _launch(args: list[str], devices: int) -> subprocess.Popen:
+    """Each process writes its output to files, not pipes: the pipes would be read one process at a
+    time, and a process that filled its own (64 KiB of warnings) would block while its peer
+    waited for it in a collective."""
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
-    return subprocess.Popen([sys.executable, "-c", SCRIPT, *args], env=env, cwd=REPO, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out, err = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")
+    p = subprocess.Popen([sys.executable, "-c", SCRIPT, *args], env=env, cwd=REPO, text=True, stdout=out, stderr=err)
+    p.output_files = (out, err)
+    return p
 
 
 def _results(procs: list[subprocess.Popen], timeout: float = 240) -> list[dict]:
     out = []
+    try:
+        for p in procs:
+            p.wait(timeout=timeout)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()  # a hung process must not outlive the test
+                p.wait()
     for p in procs:
-        stdout, stderr = p.communicate(timeout=timeout)
+        for f in p.output_files:
+            f.seek(0)
+        stdout, stderr = (f.read() for f in p.output_files)
         assert p.returncode == 0, stderr[-4000:]
         out.append(json.loads(next(ln for ln in stdout.splitlines() if ln.startswith("RESULT "))[7:]))
     return out

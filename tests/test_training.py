@@ -141,3 +141,16 @@ def test_tables_command_rescores_runs_on_one_evaluation_set(data_root, tmp_path)
     published = (tmp_path / "published" / "table1.md").read_text()
     assert "official metrics (the authors' per-batch means, batch 16" in published
     assert "UrbanNav (published)" in published
+
+
+def test_snapshot_copies_every_leaf_into_its_own_buffer_and_outlives_a_donating_step():
+    tree = jax.device_put({"a": np.arange(6.0, dtype=np.float32).reshape(2, 3),
+                           "b": {"c": np.ones((4,), jax.numpy.bfloat16)}})
+    copy = loop.snapshot(tree)
+    for x, y in zip(jax.tree.leaves(tree), jax.tree.leaves(copy)):
+        assert y.sharding == x.sharding and y.dtype == x.dtype
+        assert y.unsafe_buffer_pointer() != x.unsafe_buffer_pointer()
+    expected = jax.tree.map(np.asarray, tree)
+    donate = jax.jit(lambda t: jax.tree.map(lambda v: v * 0, t), donate_argnums=0)
+    jax.block_until_ready(donate(tree))  # the original's buffers are gone
+    jax.tree.map(np.testing.assert_array_equal, jax.tree.map(np.asarray, copy), expected)

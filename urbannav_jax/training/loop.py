@@ -173,11 +173,16 @@ def update_and_param_norms(new_params, old_params) -> dict[str, jax.Array]:
 _norms = jax.jit(update_and_param_norms)
 
 
+# One program for the whole tree, elementwise on each process's own shards: no communication.
+# A per-leaf ``jax.device_put(x, x.sharding, may_alias=False)`` ran a resharding program per leaf
+# on a multi-process array, each with its own cross-process exchange, and two processes hung in
+# them now and then (most runs of the two-process test on a fresh install).
+_copy_tree = jax.jit(lambda tree: jax.tree.map(jnp.copy, tree))
+
+
 def snapshot(tree):
     """A copy of ``tree`` in its own buffers, same shardings: it outlives a step that donates the original."""
-    # Each leaf to its own sharding: ``device=None`` means the default device, which a multi-process
-    # array (not fully addressable) cannot be put on.
-    return jax.tree.map(lambda x: jax.device_put(x, x.sharding, may_alias=False), tree)
+    return _copy_tree(tree)
 
 
 _COMPILED: dict[tuple, Any] = {}  # (StableHLO digest, options, devices) -> executable
