@@ -136,6 +136,8 @@ def conv_patches(x_BxHxWxC: jax.Array, k: int, stride: int, padding: int) -> jax
     """(B, Ho, Wo, k * k * C): each output position's k x k input window, taps in the HWIO
     kernel's row-major (row, column, channel) order, so that ``patches @ kernel.reshape(-1, O)``
     is the convolution."""
+    # Not lax.conv_general_dilated_patches: that is itself a (grouped) convolution, whose gradient
+    # is the slow path this form avoids; slices and a concatenation differentiate to pads and adds.
     b, h, w, c = x_BxHxWxC.shape
     ho, wo = (h + 2 * padding - k) // stride + 1, (w + 2 * padding - k) // stride + 1
     xp = jnp.pad(x_BxHxWxC, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
