@@ -212,3 +212,21 @@ def test_conv2d_matches_xla_convolution_and_its_gradients(k, stride, padding, si
     g_ref = jax.grad(lambda x, w: jnp.sum(reference(x, w) * probe), (0, 1))(x, w)
     for a, b in zip(g_ours, g_ref):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+
+
+def test_strided_conv_gradients_keep_their_operands_bfloat16():
+    """Under train.precision=bf16 the custom gradient returns each cotangent in its operand's
+    dtype, close to the float32 gradients."""
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(2, 9, 9, 16)).astype(np.float32))
+    w = jnp.asarray(rng.normal(size=(3, 3, 16, 8)).astype(np.float32)) * 0.1
+    probe = jnp.asarray(rng.normal(size=(2, 5, 5, 8)).astype(np.float32))
+
+    def loss(x, w):
+        return jnp.sum(film_image.conv2d(x, w, 2, 1) * probe)
+
+    g32 = jax.grad(loss, (0, 1))(x, w)
+    g16 = jax.grad(loss, (0, 1))(x.astype(jnp.bfloat16), w.astype(jnp.bfloat16))
+    for a, b in zip(g16, g32):
+        assert a.dtype == jnp.bfloat16
+        np.testing.assert_allclose(np.asarray(a, np.float32), b, rtol=0.05, atol=0.05 * float(jnp.max(jnp.abs(b))))

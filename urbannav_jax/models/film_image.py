@@ -35,6 +35,7 @@ multiple of 16 (the authors' 16 features per group).
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -112,24 +113,59 @@ def conv2d(x_BxHxWxC: jax.Array, kernel_KxKxCxO: jax.Array, stride: int, padding
     XLA:CPU's own convolution is fast forward and for stride 1, but its gradients of a strided
     convolution are not: at the authors' widths the last widening conv's input gradient
     (4 x 4 -> 2 x 2, 1024 channels) took 1.6 s a batch of 16, the stem's first two convs' ~0.3
-    and ~0.8 s (forward and both gradients). As explicit patches and one dot their gradients
-    are two dots and the patches' transpose: 29 ms, 0.14-0.19 s and 0.48-0.64 s
-    (docs/performance.md). A 1 x 1 convolution is a plain dot. Stride 1 with a wider kernel
-    keeps XLA's convolution, which beats the patches there (0.05 s against 0.09-0.11 s for a
-    3 x 3 at 28 x 28 x 128).
+    and ~0.8 s (forward and both gradients). As explicit patches and one dot (``strided_conv``)
+    their gradients are two dots and the patches' transpose (docs/performance.md). A 1 x 1
+    convolution is a plain dot. Stride 1 with a wider kernel keeps XLA's convolution, which
+    beats the patches there (0.05 s against 0.09-0.11 s for a 3 x 3 at 28 x 28 x 128).
     """
-    k, out = kernel_KxKxCxO.shape[0], kernel_KxKxCxO.shape[-1]
+    k = kernel_KxKxCxO.shape[0]
     if k == 1 and stride == 1 and padding == 0:
         return jnp.einsum("bhwc,cd->bhwd", x_BxHxWxC, kernel_KxKxCxO[0, 0], preferred_element_type=jnp.float32)
     if stride == 1:
         return jax.lax.conv_general_dilated(
             x_BxHxWxC, kernel_KxKxCxO, (1, 1), [(padding, padding)] * 2,
             dimension_numbers=("NHWC", "HWIO", "NHWC"), preferred_element_type=jnp.float32)
-    patches = conv_patches(x_BxHxWxC, k, stride, padding)
-    b, ho, wo, kkc = patches.shape
-    y = jnp.dot(patches.reshape(b * ho * wo, kkc), kernel_KxKxCxO.reshape(kkc, out),
+    return strided_conv(x_BxHxWxC, kernel_KxKxCxO, stride, padding)
+
+
+def _patches_dot(patches_BxHoxWoxKKC: jax.Array, kernel_KxKxCxO: jax.Array) -> jax.Array:
+    b, ho, wo, kkc = patches_BxHoxWoxKKC.shape
+    out = kernel_KxKxCxO.shape[-1]
+    y = jnp.dot(patches_BxHoxWoxKKC.reshape(b * ho * wo, kkc), kernel_KxKxCxO.reshape(kkc, out),
                 preferred_element_type=jnp.float32)
     return y.reshape(b, ho, wo, out)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def strided_conv(x_BxHxWxC: jax.Array, kernel_KxKxCxO: jax.Array, stride: int, padding: int) -> jax.Array:
+    """The convolution as ``conv_patches`` and one dot, with the patches' own transpose as its
+    input gradient.
+
+    Autodiff would transpose each of the k * k strided tap slices into a zero-interleaved pad of
+    the whole padded input and add them up: at the stem's 112 x 112 x 128 that is nine 106 MB
+    buffers, and XLA re-adds them inside each of the gradient's consumers (~0.3 s of a 1.9 s
+    step). ``patches_transpose`` reads the patches' gradient once and writes the input gradient
+    once. The two dot gradients are JAX's own (``jax.vjp`` of the same dot), so the kernel
+    gradient and the patches' gradient are what autodiff computes.
+    """
+    return _patches_dot(conv_patches(x_BxHxWxC, kernel_KxKxCxO.shape[0], stride, padding), kernel_KxKxCxO)
+
+
+def _strided_conv_fwd(x, kernel, stride, padding):
+    patches = conv_patches(x, kernel.shape[0], stride, padding)
+    return _patches_dot(patches, kernel), (patches, kernel, x.shape)
+
+
+def _strided_conv_bwd(stride, padding, residuals, dy):
+    patches, kernel, x_shape = residuals
+    _, dot_vjp = jax.vjp(_patches_dot, patches, kernel)
+    d_patches, d_kernel = dot_vjp(dy)
+    dx = patches_transpose(d_patches, x_shape, kernel.shape[0], stride, padding)
+    # Materialised once: left fusible, XLA recomputes the tap sum inside every consumer.
+    return jax.lax.optimization_barrier(dx.astype(patches.dtype)), d_kernel
+
+
+strided_conv.defvjp(_strided_conv_fwd, _strided_conv_bwd)
 
 
 def conv_patches(x_BxHxWxC: jax.Array, k: int, stride: int, padding: int) -> jax.Array:
@@ -145,6 +181,36 @@ def conv_patches(x_BxHxWxC: jax.Array, k: int, stride: int, padding: int) -> jax
                           (1, stride, stride, 1))
             for i in range(k) for j in range(k)]
     return jnp.concatenate(taps, axis=-1)
+
+
+def patches_transpose(d_patches_BxHoxWoxKKC: jax.Array, x_shape: tuple[int, ...], k: int, stride: int,
+                      padding: int) -> jax.Array:
+    """The transpose of ``conv_patches``: each input pixel's sum over the taps that read it.
+
+    Input row ``stride * m + r`` is read by tap row ``i = r + stride * t`` of output row ``m - t``,
+    so each of the stride x stride phases of the padded input is a sum of the phase's taps, each
+    shifted by ``(t, u)`` output positions; the phases interleave into the padded input's grid.
+    """
+    b, h, w, c = x_shape
+    _, ho, wo, _ = d_patches_BxHoxWoxKKC.shape
+    taps = d_patches_BxHoxWoxKKC.reshape(b, ho, wo, k, k, c)
+    reach = (k - 1) // stride  # the largest shift t
+    m, n = ho + reach, wo + reach  # every phase on one (m, n) grid
+    phase_rows = []
+    for r in range(stride):
+        phases = []
+        for q in range(stride):
+            acc = jnp.zeros((b, m, n, c), taps.dtype)
+            for i in range(r, k, stride):
+                for j in range(q, k, stride):
+                    t, u = i // stride, j // stride
+                    acc = acc + jnp.pad(taps[:, :, :, i, j], ((0, 0), (t, m - ho - t), (u, n - wo - u), (0, 0)))
+            phases.append(acc)
+        phase_rows.append(jnp.stack(phases, axis=3))  # (B, m, n, stride, C)
+    grid = jnp.stack(phase_rows, axis=2).reshape(b, m * stride, n * stride, c)  # rows m * stride + r
+    hp, wp = h + 2 * padding, w + 2 * padding
+    grid = jnp.pad(grid[:, :hp, :wp], ((0, 0), (0, max(0, hp - m * stride)), (0, max(0, wp - n * stride)), (0, 0)))
+    return grid[:, padding:padding + h, padding:padding + w]
 
 
 class ConvNormStage(nn.Module):
