@@ -323,6 +323,16 @@ def test_unknown_command_is_usage_and_exit_2(capsys, monkeypatch):
     assert code == 2 and "usage: urbannav {train," in err
 
 
+@family("configs")
+@pytest.mark.parametrize("command", sorted(cli.COMMANDS))
+def test_every_command_reports_a_usage_error_on_one_line(capsys, monkeypatch, command):
+    """argparse would print the whole usage block first; every command says what is wrong on one
+    line (a missing argument before the unknown flag where the command has required ones)."""
+    line = expect_error(capsys, monkeypatch, [command, "--no-such-flag"], "--help")
+    assert line.startswith(("error: urbannav ", "error: train.py")), line
+    assert "--no-such-flag" in line or "required" in line, line
+
+
 # ============================================================================= stores
 
 

@@ -24,8 +24,8 @@ class RunDirError(errors.UserError):
 
 
 def _config_parser(prog: str, description: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=description, add_help=False,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = errors.ArgumentParser(prog=prog, description=description, add_help=False,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", type=Path, default=None,
                    help="YAML config (default: configs/small.yaml)")
     p.add_argument("-h", "--help", action="store_true", help="list every config key with its default and exit")
@@ -71,9 +71,9 @@ def run_dirs(paths: list[Path]) -> list[Path]:
 
 
 def tables_main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="urbannav tables",
-                                description="Evaluate run directories on test-seen/test-unseen and write "
-                                            "Table 1 and the ablation table (Markdown, CSV, LaTeX).")
+    p = errors.ArgumentParser(prog="urbannav tables",
+                              description="Evaluate run directories on test-seen/test-unseen and write "
+                                          "Table 1 and the ablation table (Markdown, CSV, LaTeX).")
     p.add_argument("runs", nargs="+", type=Path, help="run directories (each with config.yaml and params)")
     p.add_argument("--out", type=Path, required=True, help="output directory for the tables")
     p.add_argument("--baselines", default="constant_velocity", help="comma list; '' for none")
@@ -132,9 +132,9 @@ def extract_main(argv: list[str] | None = None) -> int:
 
 
 def verify_main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="urbannav verify",
-                                description="Check feature stores: every array's SHA-256 against the manifest, "
-                                            "the index tables, and NaN/inf in features and poses.")
+    p = errors.ArgumentParser(prog="urbannav verify",
+                              description="Check feature stores: every array's SHA-256 against the manifest, "
+                                          "the index tables, and NaN/inf in features and poses.")
     p.add_argument("stores", nargs="+", type=Path, help="feature store directories (each with manifest.json)")
     p.add_argument("--mode", choices=("always", "first_use"), default="always",
                    help="always (default): rehash every file; first_use: rehash only files changed "

@@ -7,6 +7,7 @@ shows the traceback of a user error too. Standard library only: every entry poin
 
 from __future__ import annotations
 
+import argparse
 import os
 import sys
 from collections.abc import Callable, Sequence
@@ -25,6 +26,19 @@ class UserError(Exception):
 # user's input too; its message already names the path.
 PATH_ERRORS: tuple[type[OSError], ...] = (FileNotFoundError, NotADirectoryError, IsADirectoryError,
                                           PermissionError)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's parser with its usage errors on one line: ``error: PROG: MESSAGE (see PROG --help)``.
+
+    argparse prints the whole usage block (several lines for a command with many options) before
+    its error; every command reports bad input as one line, exit 2, and this is that line for
+    flags and positional arguments. Subparsers inherit the class.
+    """
+
+    def error(self, message: str) -> NoReturn:
+        print(f"error: {self.prog}: {' '.join(message.split())} (see {self.prog} --help)", file=sys.stderr)
+        sys.exit(EXIT_USER_ERROR)
 
 
 def one_line(error: BaseException) -> str:

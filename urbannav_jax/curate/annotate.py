@@ -45,7 +45,6 @@ CLI::
 
 from __future__ import annotations
 
-import argparse
 import collections
 import json
 import math
@@ -63,7 +62,7 @@ from urbannav_jax import atomic
 from urbannav_jax.config import CurateConfig
 from urbannav_jax.curate.vlm import ReplyError, VlmClient, VlmFailure, VlmSettings, user_message
 from urbannav_jax.data.geometry import planar_relative
-from urbannav_jax.errors import UserError
+from urbannav_jax.errors import ArgumentParser, UserError
 from urbannav_jax.official.layout import (
     DEFAULT_POSE_STRIDE,
     LABELS,
@@ -450,8 +449,8 @@ def annotate_dataset(data_dir: str | Path, cfg: CurateConfig, *, url: str | None
 def main(argv: list[str] | None = None) -> int:
     from urbannav_jax.curate.trajectories import load_curate_config
 
-    p = argparse.ArgumentParser(prog="urbannav annotate",
-                                description="Landmarks and instructions from a VLM -> label.json per trajectory.")
+    p = ArgumentParser(prog="urbannav annotate",
+                       description="Landmarks and instructions from a VLM -> label.json per trajectory.")
     p.add_argument("data_dir", type=Path, help="folder of trajectory folders (frames + traj_data.txt)")
     p.add_argument("--vlm", default=None, help="base URL of an OpenAI-compatible endpoint (default curate.vlm_url)")
     p.add_argument("--ids", type=Path, default=None, help="a text file of trajectory ids, one a line (default: all)")

@@ -30,7 +30,6 @@ checked before the first stage starts. CLI::
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -40,7 +39,7 @@ from pathlib import Path
 
 from urbannav_jax import atomic
 from urbannav_jax.config import CurateConfig
-from urbannav_jax.errors import UserError
+from urbannav_jax.errors import ArgumentParser, UserError
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".webm", ".avi", ".mov", ".m4v")
 POSE_SUFFIXES = (".txt", ".csv")
@@ -228,9 +227,9 @@ def _size(text: str) -> tuple[int, int] | None:
 def main(argv: Sequence[str] | None = None) -> int:
     from urbannav_jax.curate.trajectories import load_curate_config
 
-    p = argparse.ArgumentParser(prog="urbannav build-dataset",
-                                description="Walking videos + VO poses -> clips, poses, filter, VLM annotation: "
-                                            "an official-layout dataset. Resumable: rerun the same command.")
+    p = ArgumentParser(prog="urbannav build-dataset",
+                       description="Walking videos + VO poses -> clips, poses, filter, VLM annotation: "
+                                   "an official-layout dataset. Resumable: rerun the same command.")
     p.add_argument("videos_dir", type=Path, help="folder of videos; a file's stem is its video id")
     p.add_argument("--poses", type=Path, required=True, help="folder with one pose file a video: <video id>.txt ...")
     p.add_argument("--vlm", default=None, help="base URL of an OpenAI-compatible endpoint (default curate.vlm_url)")

@@ -40,7 +40,6 @@ writes ``PREFIX.json`` and ``PREFIX.md`` (default ``DATA_DIR/filter_report``) at
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -53,7 +52,7 @@ import numpy as np
 from urbannav_jax import atomic
 from urbannav_jax.config import CurateConfig
 from urbannav_jax.data.geometry import quat_to_matrix
-from urbannav_jax.errors import UserError
+from urbannav_jax.errors import ArgumentParser, UserError
 from urbannav_jax.official.layout import TRAJ_DATA, list_trajectory_ids, parse_traj_data, scan_frames
 
 RULES = ("pitch", "view_motion", "crowd")
@@ -377,9 +376,9 @@ def filter_dataset(data_dir: str | Path, cfg: CurateConfig | None = None, detect
 def main(argv: list[str] | None = None) -> int:
     from urbannav_jax.curate.trajectories import load_curate_config
 
-    p = argparse.ArgumentParser(prog="urbannav filter-report",
-                                description="Apply the robot-compatible filter (pitch, view vs motion, crowds) "
-                                            "to trajectory folders and write the report (JSON + Markdown).")
+    p = ArgumentParser(prog="urbannav filter-report",
+                       description="Apply the robot-compatible filter (pitch, view vs motion, crowds) "
+                                   "to trajectory folders and write the report (JSON + Markdown).")
     p.add_argument("data_dir", type=Path, help="folder of trajectory folders (frames + traj_data.txt)")
     p.add_argument("--out", type=Path, default=None, help="report prefix (default DATA_DIR/filter_report)")
     p.add_argument("--ids", type=Path, default=None, help="a text file of trajectory ids, one a line (default: all)")

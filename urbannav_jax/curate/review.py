@@ -21,7 +21,6 @@ resulting decisions into ``<pre id="selftest">``: the hook a headless-browser te
 
 from __future__ import annotations
 
-import argparse
 import html
 import json
 import os
@@ -33,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from urbannav_jax import atomic
-from urbannav_jax.errors import UserError
+from urbannav_jax.errors import ArgumentParser, UserError
 from urbannav_jax.official.layout import (
     DEFAULT_POSE_STRIDE,
     LABELS,
@@ -286,8 +285,8 @@ def apply_decisions(data_dir: str | Path, decisions: Sequence[Decision]) -> dict
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="urbannav review",
-                                description="Static HTML pages to accept / reject the VLM's instructions.")
+    p = ArgumentParser(prog="urbannav review",
+                       description="Static HTML pages to accept / reject the VLM's instructions.")
     p.add_argument("data_dir", type=Path)
     p.add_argument("--out", type=Path, required=True, help="folder for index.html and one page a trajectory")
     p.add_argument("--ids", type=Path, default=None, help="a text file of trajectory ids (default: all labelled)")
@@ -303,8 +302,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def apply_main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="urbannav apply-review",
-                                description="Drop the instructions rejected in review from label.json.")
+    p = ArgumentParser(prog="urbannav apply-review",
+                       description="Drop the instructions rejected in review from label.json.")
     p.add_argument("data_dir", type=Path)
     p.add_argument("decisions", type=Path, nargs="+", help="decisions-*.json files saved from the review pages")
     args = p.parse_args(argv)

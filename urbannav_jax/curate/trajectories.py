@@ -35,7 +35,6 @@ expressed relative to its first pose, ``inverse(T_first) @ T``, so its first row
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import math
@@ -51,7 +50,7 @@ import numpy as np
 from urbannav_jax import atomic
 from urbannav_jax.config import ConfigError, CurateConfig, load_config
 from urbannav_jax.data.geometry import quat_to_matrix
-from urbannav_jax.errors import UserError
+from urbannav_jax.errors import ArgumentParser, UserError
 from urbannav_jax.official.layout import POSE_COLUMNS, TRAJ_DATA, is_valid_traj_id, scan_frames
 
 PoseFormat = Literal["auto", "tum", "colmap", "csv"]
@@ -543,7 +542,7 @@ def load_curate_config(path: str | None, overrides: Sequence[str]) -> CurateConf
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="urbannav import-poses",
         description="Visual-odometry poses (TUM, COLMAP images.txt, CSV) -> traj_data.txt at 5 Hz in each clip "
                     "folder, relative to the clip's first pose.")

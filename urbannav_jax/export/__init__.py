@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import argparse
 
+from urbannav_jax.errors import ArgumentParser
 from urbannav_jax.export.bundle_writer import PLATFORMS, PRECISIONS, ExportError, ExportResult, export_bundle
 
 __all__ = ["ExportError", "ExportResult", "export_bundle", "main"]
 
 
 def build_parser(prog: str = "urbannav export") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    p = ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
     p.add_argument("run_dir", help="a finished run directory (config.yaml, params.safetensors)")
     p.add_argument("out_dir", help="the bundle directory to write (an existing bundle is replaced)")
     p.add_argument("--platforms", default="cpu",

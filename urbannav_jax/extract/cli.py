@@ -8,6 +8,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from urbannav_jax.errors import ArgumentParser
 from urbannav_jax.extract.options import ExtractOptions
 from urbannav_jax.extract.pipeline import extract
 from urbannav_jax.extract.shards import parse_shard
@@ -44,9 +45,9 @@ def _split_arg(text: str) -> tuple[str, Path]:
     return name, Path(path)
 
 
-def build_parser(prog: str = "python -m urbannav_jax.extract") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description="Encode an official-layout UrbanNav dataset into feature "
-                                "stores <out>/<split>/ (resumable: rerun the same command after an interruption).")
+def build_parser(prog: str = "urbannav extract") -> argparse.ArgumentParser:
+    p = ArgumentParser(prog=prog, description="Encode an official-layout UrbanNav dataset into feature "
+                       "stores <out>/<split>/ (resumable: rerun the same command after an interruption).")
     p.add_argument("--data", required=True, type=Path, help="dataset folder, one sub-folder per trajectory")
     p.add_argument("--split", required=True, action="append", type=_split_arg, metavar="NAME=FILE",
                    help="a split file (pickle or text) and the store name it becomes; repeatable")

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from urbannav_jax.data.store import MANIFEST, FeatureStore
+from urbannav_jax.errors import ArgumentParser
 from urbannav_jax.extract import shards
 from urbannav_jax.extract.assemble import StoreEncoders, assemble
 from urbannav_jax.extract.options import ExtractError, ExtractOptions
@@ -256,9 +257,9 @@ def _text_encoder(options: MergeOptions, params: dict, batch_size: int, cache: d
 
 
 def build_parser(prog: str = "urbannav merge-stores") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description="Join the finished parts of a sharded extraction "
-                                "(<out>/<split>.part-I-of-N/, from `extract --shard I/N`) into one store per "
-                                "split, <out>/<split>/, identical to what one job would have written.")
+    p = ArgumentParser(prog=prog, description="Join the finished parts of a sharded extraction "
+                       "(<out>/<split>.part-I-of-N/, from `extract --shard I/N`) into one store per "
+                       "split, <out>/<split>/, identical to what one job would have written.")
     p.add_argument("--out", required=True, type=Path, help="the --out of the shard jobs")
     p.add_argument("--split", action="append", default=[], metavar="NAME",
                    help="merge only this split (repeatable; default: every split with parts)")

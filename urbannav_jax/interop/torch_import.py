@@ -32,7 +32,7 @@ import numpy as np
 
 from urbannav_jax import atomic
 from urbannav_jax import config as config_lib
-from urbannav_jax.errors import UserError
+from urbannav_jax.errors import ArgumentParser, UserError
 
 WRAPPER_KEYS = ("model", "state_dict", "model_state_dict")
 UNUSED_ALWAYS = (re.compile(r"^sa_layer\."), re.compile(r"\.num_batches_tracked$"),
@@ -350,11 +350,10 @@ def import_checkpoint(ckpt: Path, cfg: config_lib.Config, out: Path) -> tuple[co
 
 
 def main(argv: list[str] | None = None) -> None:
-    import argparse
 
-    p = argparse.ArgumentParser(prog="urbannav import-torch",
-                                description="Turn a checkpoint of the authors' PyTorch training (film, mlp or "
-                                            "cross_attention) into a run directory for evaluation and tables.")
+    p = ArgumentParser(prog="urbannav import-torch",
+                       description="Turn a checkpoint of the authors' PyTorch training (film, mlp or "
+                                   "cross_attention) into a run directory for evaluation and tables.")
     p.add_argument("checkpoint", type=Path, help="a .pth state_dict saved by the authors' train.py")
     p.add_argument("--config", type=Path, required=True, help="YAML config for everything the weights do not fix")
     p.add_argument("--out", type=Path, required=True, help="run directory to create")

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from urbannav_jax import config as config_lib
+from urbannav_jax.errors import ArgumentParser
 
 OFFICIAL_D_V, OFFICIAL_D_T = 1024, 512
 SYNTH_DATASET = "urbannav_synth"
@@ -127,10 +128,9 @@ def summarize(cfg: config_lib.Config, max_depth: int = 2) -> tuple[str, int]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import argparse
 
-    p = argparse.ArgumentParser(prog="urbannav summary",
-                                description="The policy's parameter count by module, without allocating weights.")
+    p = ArgumentParser(prog="urbannav summary",
+                       description="The policy's parameter count by module, without allocating weights.")
     p.add_argument("--config", type=Path, default=None, help="YAML config (default: configs/small.yaml)")
     p.add_argument("--depth", type=int, default=2, help="module nesting levels to list (default 2)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted overrides, e.g. model.fusion=mlp")

@@ -32,7 +32,6 @@ when every trajectory is good, 1 when some were skipped, 2 for a strict-mode fai
 
 from __future__ import annotations
 
-import argparse
 import collections
 import functools
 import json
@@ -45,6 +44,7 @@ from pathlib import Path
 from typing import Literal
 
 from urbannav_jax import atomic
+from urbannav_jax.errors import ArgumentParser
 from urbannav_jax.official.layout import (
     DEFAULT_POSE_STRIDE,
     Kind,
@@ -271,7 +271,7 @@ def validate_dataset(root: str | os.PathLike[str], split_ids: Sequence[str] | st
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="python -m urbannav_jax.official.validate",
         description="Validate an official-layout UrbanNav dataset; bad trajectories are listed.")
     parser.add_argument("data_dir", help="folder holding one sub-folder per trajectory")

@@ -46,7 +46,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from urbannav_jax.errors import UserError
+from urbannav_jax.errors import ArgumentParser, UserError
 from urbannav_jax.official.layout import frame_name, is_valid_traj_id
 
 # Container frame counts can be estimates (from duration x fps); a shortfall beyond this many
@@ -230,7 +230,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="python -m urbannav_jax.official.video",
         description="Split walking videos into clips of 1 FPS frames in the official layout.")
     parser.add_argument("videos", nargs="+", help="video files; the clip ids use the file stem")

@@ -11,7 +11,7 @@ import dataclasses
 from pathlib import Path
 
 from urbannav_jax import config as config_lib
-from urbannav_jax.errors import UserError
+from urbannav_jax.errors import ArgumentParser, UserError
 from urbannav_jax.replay import features as features_lib
 from urbannav_jax.replay import movie as movie_lib
 from urbannav_jax.replay import sources
@@ -29,10 +29,10 @@ class ReplayError(UserError, ValueError):
 
 
 def build_parser(prog: str = "urbannav replay") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                description="Replay a recording through the navigation loop offline: one PNG per "
-                                            "step (frame, planned waypoints, arrival probability, command), a "
-                                            "movie, commands.csv, summary.json; from a bag also the /cmd_vel bag.")
+    p = ArgumentParser(prog=prog, epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Replay a recording through the navigation loop offline: one PNG per "
+                                   "step (frame, planned waypoints, arrival probability, command), a "
+                                   "movie, commands.csv, summary.json; from a bag also the /cmd_vel bag.")
     p.add_argument("bundle", type=Path, help="policy bundle directory (from `urbannav export`)")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--frames", type=Path, help="a folder of images (file-name order) or a video file")

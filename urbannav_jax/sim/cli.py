@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from urbannav_jax import atomic
-from urbannav_jax.errors import UserError
+from urbannav_jax.errors import ArgumentParser, UserError
 from urbannav_jax.sim import episodes as episodes_lib
 from urbannav_jax.sim.agents import PEDESTRIAN_RULES, OracleDriver, PolicyDriver, RunPolicy, SimConfig
 from urbannav_jax.sim.rollout import EpisodeResult, run_episode
@@ -115,7 +115,7 @@ def episodes_csv(eps: list, results: list[EpisodeResult]) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="urbannav closed-loop", description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="urbannav closed-loop", description=__doc__.split("\n")[0])
     p.add_argument("run_dir", type=Path)
     p.add_argument("--compare", type=Path, nargs="*", default=[],
                    help="more run directories (e.g. the text-blind control) driven on the same episodes")

@@ -38,6 +38,7 @@ import numpy as np
 from urbannav_jax import atomic
 from urbannav_jax.data.batch import SAMPLE_FIELDS
 from urbannav_jax.data.pipeline import RECORDED_SYNTH_KEYS
+from urbannav_jax.errors import ArgumentParser
 from urbannav_jax.sim import episodes as episodes_lib
 from urbannav_jax.sim import world
 from urbannav_jax.sim.agents import PolicyDriver, SimConfig, points_at, project_onto
@@ -178,7 +179,7 @@ def save(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> Path:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m urbannav_jax.sim.dagger", description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="python -m urbannav_jax.sim.dagger", description=__doc__.split("\n")[0])
     p.add_argument("run_dir", type=Path, help="a run trained on the embedded benchmark (urbannav_synth)")
     p.add_argument("--episodes", type=int, default=64, help="episodes per condition (normal, noisy, obstructed)")
     p.add_argument("--seed", type=int, default=SEED,

@@ -23,13 +23,13 @@ text-blind policy reads too, is not in it: a policy may do better by using both.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 
 from urbannav_jax.data.sampling import FUTURE_TURN_DEG, PAST_STRAIGHT_DEG
+from urbannav_jax.errors import ArgumentParser
 from urbannav_jax.runtime import bundle
 from urbannav_jax.sim.cli import ClosedLoopError, load_policy
 from urbannav_jax.sim.world import relative_to
@@ -79,7 +79,7 @@ def _by_sight(side_ok: np.ndarray, seen: np.ndarray) -> dict[str, float | None]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m urbannav_jax.sim.decision_windows")
+    p = ArgumentParser(prog="python -m urbannav_jax.sim.decision_windows")
     p.add_argument("run_dirs", type=Path, nargs="+")
     p.add_argument("--walks", type=int, default=8, help="walks per city")
     p.add_argument("--split", choices=("test_unseen", "test_seen", "train"), default="test_unseen",
