@@ -15,6 +15,7 @@ from fake_vlm import KIOSK, FakeVlm
 from urbannav_jax.config import CurateConfig
 from urbannav_jax.curate import build
 from urbannav_jax.curate.vlm import VlmConfigError
+from urbannav_jax.errors import UserError
 from urbannav_jax.official.validate import validate_dataset
 
 SIZE = (72, 128)  # h, w: the tiny DINOv2 crop (56, 112) fits
@@ -134,6 +135,45 @@ def test_bad_inputs_fail_before_any_stage(inputs, tmp_path):
     with pytest.raises(build.BuildError, match="not a directory"):
         build.main([str(tmp_path / "missing"), "--poses", str(empty), "--out", str(tmp_path / "o"), "--vlm", "http://x"])
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("change,match", [
+    (dict(frame_step=0), "--frame-step: expected a whole number >= 1, got 0"),
+    (dict(frame_offset=-3), "--frame-offset: expected a whole number >= 0"),
+    (dict(fps=-1.0), "--fps: expected frames a second > 0"),
+    (dict(min_clip_seconds=float("nan")), "--min-clip-seconds: expected a number of seconds >= 0"),
+    (dict(time_unit="frames"), "walkA.txt: --time-unit frames: pass the frame rate"),
+])
+def test_bad_numbers_fail_before_any_stage(inputs, tmp_path, change, match):
+    options = build.BuildOptions(inputs / "videos", inputs / "poses", tmp_path / "out", vlm_url="http://127.0.0.1:9")
+    with pytest.raises(UserError, match=match):
+        build.build_dataset(dataclasses.replace(options, **change), curate_cfg(inputs / "detections.json"))
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_bad_pose_file_or_a_foreign_output_folder_fails_before_any_stage(inputs, tmp_path):
+    cfg = curate_cfg(inputs / "detections.json")
+    poses = tmp_path / "poses"
+    poses.mkdir()
+    for name in VIDEOS:
+        (poses / f"{name}.txt").write_text((inputs / "poses" / f"{name}.txt").read_text())
+    (poses / "walkB.txt").write_text("0 0 0 0 0 0 0 1\nabc def\n")
+    options = build.BuildOptions(inputs / "videos", poses, tmp_path / "out", vlm_url="http://127.0.0.1:9")
+    with pytest.raises(UserError, match="walkB.txt: line 2: expected 8 fields"):
+        build.build_dataset(options, cfg)
+    assert not (tmp_path / "out").exists()  # walkA's clips were not cut first
+
+    options = dataclasses.replace(options, poses_dir=inputs / "poses")
+    (tmp_path / "a_file").write_text("keep")
+    with pytest.raises(build.BuildError, match="a_file: --out exists and is not a folder"):
+        build.build_dataset(dataclasses.replace(options, out=tmp_path / "a_file"), cfg)
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep")
+    with pytest.raises(build.BuildError, match="foreign: --out is not empty and not an earlier build-dataset"):
+        build.build_dataset(dataclasses.replace(options, out=foreign), cfg)
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+    assert (tmp_path / "a_file").read_text() == "keep"
 
 
 @pytest.mark.slow

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -106,6 +107,29 @@ def find_inputs(options: BuildOptions) -> BuildInputs:
                              f"({video.stem}.txt, {video.stem}.csv or {video.stem}/images.txt), found {len(found)}")
         poses[video.stem] = found[0]
     return BuildInputs(videos, poses)
+
+
+def check_options(options: BuildOptions, inputs: BuildInputs) -> None:
+    """The numbers, the output folder and every pose file, before the first stage writes anything."""
+    from urbannav_jax.curate.trajectories import FrameClock, load_poses
+
+    if not (math.isfinite(options.min_clip_seconds) and options.min_clip_seconds >= 0):
+        raise BuildError(f"--min-clip-seconds: expected a number of seconds >= 0, got {options.min_clip_seconds}")
+    if not (math.isfinite(options.fps) and options.fps >= 0):
+        raise BuildError(f"--fps: expected frames a second > 0 (0: not given), got {options.fps}")
+    if options.frame_step < 1:
+        raise BuildError(f"--frame-step: expected a whole number >= 1, got {options.frame_step}")
+    if options.frame_offset < 0:
+        raise BuildError(f"--frame-offset: expected a whole number >= 0, got {options.frame_offset}")
+    out = options.out
+    if out.exists() and not out.is_dir():
+        raise BuildError(f"{out}: --out exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / STATE).is_dir():
+        raise BuildError(f"{out}: --out is not empty and not an earlier build-dataset's output "
+                         f"(no {STATE}); give a new or empty folder")
+    clock = FrameClock(options.time_unit, options.fps, options.frame_step, options.frame_offset)
+    for pose_file in inputs.poses.values():
+        load_poses(pose_file, clock=clock)  # a malformed row or a missing frame rate names its file and line
 
 
 def _marker(out: Path, stage: str, name: str) -> Path:
@@ -183,6 +207,7 @@ def build_dataset(options: BuildOptions, cfg: CurateConfig, *, client=None,
     from urbannav_jax.curate.vlm import VlmSettings
 
     inputs = find_inputs(options)
+    check_options(options, inputs)
     prompts = load_prompts(options.prompts_dir or cfg.vlm_prompts_dir or None)
     if client is None:
         VlmSettings.from_config(cfg, options.vlm_url)  # a missing or bad URL fails before the first stage
