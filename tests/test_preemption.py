@@ -334,6 +334,9 @@ def test_sigkill_at_three_random_steps_then_resume_ends_bit_identical(data_root,
     run_to_the_end(train_command(data_root, tmp_path, *KILL_RUN), env)
     results = json.loads((tmp_path / "kill" / "results.json").read_text())
     assert 0 < results["resumed_from"] < 40
+    records = [json.loads(line) for line in metrics.read_text().splitlines()]  # every line whole
+    assert [r["step"] for r in records if r["split"] == "train"] == list(range(1, 41))  # each step once
+    assert [r["step"] for r in records if r["split"] == "val"] == [10, 20, 30, 40]
     assert results["params_sha256"] == straight_results["params_sha256"]
     assert checkpointing.read_best(tmp_path / "kill") == straight_best  # the comparison survived the kills
 

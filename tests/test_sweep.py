@@ -11,13 +11,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from event_files import read_scalars
 from random_store import make_dataset
 from test_train_golden import golden_batch
 
 from urbannav_jax import config as config_lib
 from urbannav_jax.evaluation import rescore
 from urbannav_jax.models import policy
-from urbannav_jax.training import loop, losses, optim, run_files, sweep
+from urbannav_jax.training import event_writers, loop, losses, optim, run_files, sweep
 
 TINY = ["model.attn_dim=16", "model.num_layers=1", "model.num_heads=2", "model.decoder_dims=16,8",
         "model.dropout=0.1", "train.batch_size=8", "train.log_every=2", "eval.batch_size=32", "train.progress=false",
@@ -218,6 +219,9 @@ def test_member_matches_a_standalone_run_of_its_config(data_root, tmp_path):
     train_a, train_b = ([r for r in log if r["split"] == "train"] for log in logs)
     assert [r["step"] for r in train_b] == [2, 4, 6]
     assert [r["loss"] for r in train_a] == pytest.approx([r["loss"] for r in train_b], rel=1e-5)
+    if event_writers.tensorboard_available():  # train.log_to=auto: the member's curves for TensorBoard too
+        scalars = read_scalars(member / event_writers.EVENTS_DIR)
+        assert sorted(scalars["train/loss"]) == [2, 4, 6] and list(scalars["val/AOE"]) == [6]
 
     # the weight and the seed each change the member
     p = {n: flat_params(members / n) for n in names}

@@ -67,6 +67,27 @@ def test_resume_from_checkpoint_is_bit_identical(data_root, tmp_path):
     assert resumed["params_sha256"] == straight["params_sha256"]
 
 
+def test_a_resume_after_a_kill_logs_every_step_once(data_root, tmp_path):
+    """A kill after the checkpoint at step 4 but with steps 5 and 6 logged: the resume cuts
+    metrics.jsonl back to what it held at step 4, so each step is logged once."""
+    import shutil
+
+    args = ("train.steps=8", "train.name=killed", "train.checkpoint_every=2", "train.log_every=1",
+            "train.eval_every=3")
+    loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, *args, "train.stop_after=6"))
+    run = tmp_path / "killed"
+    shutil.rmtree(run / "checkpoints" / "6")  # as if killed before the save at step 6 was written
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["step"] for x in lines if json.loads(x)["split"] == "train"] == [1, 2, 3, 4, 5, 6]
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write('{"step": 7, "split": "tr')  # and a record cut off mid-write
+    resumed = loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, *args))
+    assert resumed["resumed_from"] == 4
+    records = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if r["split"] == "train"] == list(range(1, 9))
+    assert [r["step"] for r in records if r["split"] == "val"] == [3, 6, 8]
+
+
 def test_text_blind_ignores_the_instruction(data_root, tmp_path):
     cfg = tiny_cfg(data_root, tmp_path, "train.steps=2", "train.name=blind", "train.text_blind=true")
     loop.train_and_evaluate(cfg)

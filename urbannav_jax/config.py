@@ -252,6 +252,9 @@ class TrainConfig:
     cpu_fusions: Literal["default", "dots"] = field(default="default", metadata=_RESUMABLE)
     controls: tuple[Control, ...] = field(default=(), metadata=_RESUMABLE)  # the main job also trains these
     progress: bool = field(default=True, metadata=_RESUMABLE)
+    # Besides metrics.jsonl (always written): "tensorboard" event files in <run>/tensorboard/
+    # (the tensorboard extra), "auto" = those when tensorboardX is installed, "jsonl" = none.
+    log_to: Literal["auto", "jsonl", "tensorboard"] = field(default="auto", metadata=_RESUMABLE)
     # devices of the mesh's "fsdp" axis: params and Adam moments are sharded over them, the batch over
     # all devices; the "data" axis gets the rest (device count / fsdp). 1 = plain data parallel. The
     # checkpoint restores onto any layout, so a resumed run may change it (urbannav_jax/training/distributed.py)

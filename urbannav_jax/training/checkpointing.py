@@ -117,17 +117,27 @@ class Checkpointer:
             self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=self._max_to_keep, create=True)
         )
 
-    def save(self, step: int, state: Any, iterator, cfg: config_lib.Config) -> None:
+    def save(self, step: int, state: Any, iterator, cfg: config_lib.Config, log_bytes: int | None = None) -> None:
+        """``log_bytes``: the size of the run's metrics log when this step is saved, which a resume
+        from this step cuts the log back to (the records after it are written again)."""
         if self._mngr.latest_step() == step:
             return
+        meta = {"step": step, "config": config_lib.to_dict(cfg)}
+        if log_bytes is not None:
+            meta["log_bytes"] = log_bytes
         self._mngr.save(
             step,
             args=ocp.args.Composite(
                 state=ocp.args.StandardSave(state),
                 data=grain.checkpoint.CheckpointSave(iterator),
-                meta=ocp.args.JsonSave({"step": step, "config": config_lib.to_dict(cfg)}),
+                meta=ocp.args.JsonSave(meta),
             ),
         )
+
+    def log_bytes(self, step: int) -> int | None:
+        """The metrics log's size recorded with the checkpoint at ``step`` (None: not recorded)."""
+        saved = self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        return saved.get("log_bytes")
 
     def _restore_step(self, step: int, state: Any, iterator, cfg: config_lib.Config):
         saved = self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]

@@ -33,7 +33,16 @@ from urbannav_jax.errors import UserError
 from urbannav_jax.evaluation import scoring
 from urbannav_jax.evaluation.predictions import policy_predictor
 from urbannav_jax.models import policy
-from urbannav_jax.training import checkpointing, distributed, losses, optim, preemption, profiling, run_files
+from urbannav_jax.training import (
+    checkpointing,
+    distributed,
+    event_writers,
+    losses,
+    optim,
+    preemption,
+    profiling,
+    run_files,
+)
 
 # Metrics whose window value is the last step's (a state, a schedule), not the window mean.
 LAST_VALUE_METRICS = ("lr", "param_norm", "update_norm")
@@ -356,6 +365,7 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     saves a checkpoint of that step and returns ``preempted_at`` (see ``preemption``).
     """
     distributed.initialize(cfg.dist)  # first: a multi-process job must join before JAX starts
+    event_writers.check_log_to(cfg.train.log_to)
     run = check_run_dir(cfg)
     if run.finished:
         return _finished_results(run, cfg)
@@ -386,6 +396,12 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
         raise
     start = int(jax.device_get(state.step))
     run.write_config(cfg)  # the command is accepted: record what runs
+    # The steps past the restored checkpoint run again: their records from the killed run go.
+    logged = ckpt.log_bytes(start) if start else 0
+    if logged is not None:
+        run.rewind_log(logged)
+    if distributed.is_primary():
+        run.event_writers = event_writers.open_event_writers(cfg.train.log_to, run.path, purge_step=start + 1)
 
     # The text-blind control's batches get their zero instruction here, on the host, so that it
     # runs (and reuses) the policy's very program.
@@ -436,22 +452,24 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
                     validate(done)
                 if cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0 and done < steps:
                     log.check(done)
-                    ckpt.save(done, state, iterator, cfg)
+                    ckpt.save(done, state, iterator, cfg, run.log_bytes())
                 if _stop_for_notice(notice, done, cfg.train.log_every):
                     stopped = done
                     log.flush(done)  # the partial log window too: the resumed run will not replay it
                     break
             log.check(stopped)
-            ckpt.save(stopped, state, iterator, cfg)
+            ckpt.save(stopped, state, iterator, cfg, run.log_bytes())
     finally:
         profiler.stop()  # a window cut short (stop_after, preemption, an error) still writes its trace
         log.bar.close()
         ckpt.close()  # waits for a save in flight, so an error never leaves half a checkpoint
     if stopped < end:
+        run.close_event_writers()
         return _preempted(cfg, notice, stopped, steps, ckpt)
     if end < steps:
         print(f"{cfg.train.name}: stopped at step {end} of {steps} (train.stop_after={cfg.train.stop_after}); "
               "run the same command without train.stop_after (or with a larger one) to resume", flush=True)
+        run.close_event_writers()
         return {"name": cfg.train.name, "stopped_at": end, "steps": steps}
 
     variables = {"params": state.params, "batch_stats": state.batch_stats}
@@ -462,6 +480,7 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     results["splits"] = scoring.evaluate_variables(variables, cfg, mesh, data.eval_stores)
     results["params_sha256"] = run.save_params(variables)
     run.write_results(results)
+    run.close_event_writers()
     return results
 
 

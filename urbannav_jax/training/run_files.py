@@ -33,6 +33,7 @@ from urbannav_jax.training import distributed
 
 PARAMS_FILE = "params.safetensors"
 RESULTS_FILE = "results.json"
+METRICS_FILE = "metrics.jsonl"
 CONFIG_FILE = "config.yaml"
 
 
@@ -79,6 +80,7 @@ def params_digest(flat: dict[str, np.ndarray]) -> str:
 class RunDir:
     def __init__(self, path: Path):
         self.path = Path(path)
+        self.event_writers: list = []  # more sinks for ``log`` (training/event_writers.py)
 
     @primary_only
     def write_config(self, cfg: config_lib.Config) -> None:
@@ -108,8 +110,35 @@ class RunDir:
 
     @primary_only
     def log(self, record: dict[str, Any]) -> None:
-        with open(self.path / "metrics.jsonl", "a", encoding="utf-8") as f:
+        with open(self.path / METRICS_FILE, "a", encoding="utf-8") as f:
             f.write(json.dumps(record, allow_nan=True) + "\n")
+        for writer in self.event_writers:
+            writer.write(record)
+
+    def close_event_writers(self) -> None:
+        writers, self.event_writers = self.event_writers, []
+        for writer in writers:
+            writer.close()
+
+    def log_bytes(self) -> int:
+        """The metrics log's size now: what a checkpoint saved now records (``rewind_log``)."""
+        path = self.path / METRICS_FILE
+        return path.stat().st_size if path.is_file() else 0
+
+    @primary_only
+    def rewind_log(self, size: int) -> None:
+        """Cut the metrics log back to its first ``size`` bytes, atomically.
+
+        A run killed after a checkpoint logged the steps past it, and its resume logs them again;
+        cut back to the size recorded with the restored checkpoint (0 for a run that starts over),
+        the log holds every step once.
+        """
+        path = self.path / METRICS_FILE
+        if not path.is_file() or path.stat().st_size <= size:
+            return
+        with open(path, "rb") as f:
+            kept = f.read(size)
+        atomic.write_bytes(path, kept)
 
     def save_params(self, variables: dict) -> str:
         """Write the final params (process 0); every process calls it and gets the digest."""

@@ -62,7 +62,7 @@ from urbannav_jax.errors import UserError
 from urbannav_jax.evaluation import scoring
 from urbannav_jax.evaluation.predictions import policy_predictor
 from urbannav_jax.models import policy
-from urbannav_jax.training import distributed, experiment, loop, losses, optim, run_files
+from urbannav_jax.training import distributed, event_writers, experiment, loop, losses, optim, run_files
 
 SWEEPABLE = ("loss.w_reg", "loss.w_ori", "loss.w_arr", "loss.w_hall", "loss.w_heading", "train.seed")
 # Prefixes (or keys) that change the shapes of the program or the batches it is fed.
@@ -311,6 +311,10 @@ def train_members(base: config_lib.Config, members: list[Member], data, *, progr
     t_compile = time.perf_counter()
 
     runs = [run_files.RunDir(loop.run_path(m.cfg)) for m in members]
+    for run, m in zip(runs, members, strict=True):  # a member always trains from step 0: a killed
+        run.rewind_log(0)                             # attempt's records go
+        if distributed.is_primary():
+            run.event_writers = event_writers.open_event_writers(m.cfg.train.log_to, run.path, purge_step=1)
     logs = _MemberLogs(runs, cfg.train.batch_size)
     bar = run_files.progress_bar(total=steps, initial=0, enabled=progress, desc=f"{base_name(members)} x{len(members)}")
     try:
@@ -331,6 +335,8 @@ def train_members(base: config_lib.Config, members: list[Member], data, *, progr
         jax.block_until_ready(state)
     finally:
         bar.close()
+        for run in runs:
+            run.close_event_writers()
     t_train = time.perf_counter()
     host = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
     variables = [member_slice(host, i) for i in range(len(members))]
@@ -351,7 +357,10 @@ def _score_member(member: Member, variables: dict, trained: Trained, data, val_s
                                "num_params": trained.num_params}
     if val_set is not None:
         val = scoring.score_eval_set(policy_predictor(variables, member.cfg, mesh), data.train, val_set, member.cfg)
+        if distributed.is_primary():
+            run.event_writers = event_writers.open_event_writers(member.cfg.train.log_to, run.path)
         run.log({"step": trained.steps, "split": "val", **scoring.headline(val)})
+        run.close_event_writers()
         results["val"] = val
     results["splits"] = scoring.evaluate_variables(variables, member.cfg, mesh, data.eval_stores)
     results["params_sha256"] = run.save_params(variables)
@@ -418,6 +427,7 @@ def run_sweep(config_path: Path | None, tokens: typing.Sequence[str], *, progres
     overrides, axes = split_grid(tokens)
     base, members = build_members(config_path, overrides, axes)
     check_sweep_config(base)
+    event_writers.check_log_to(base.train.log_to)
     if jax.process_count() > 1:
         raise SweepError("urbannav sweep runs in one process (its members share one host's data stream); "
                          f"this job has {jax.process_count()} processes")
