@@ -1,4 +1,5 @@
-"""The pictures of a drive as one movie: MP4 through OpenCV (mp4v), or GIF through Pillow if installed.
+"""The pictures of a drive as one movie: MP4 (H.264 through PyAV, else mp4v: ``urbannav_jax/mp4.py``), or GIF
+through Pillow if installed.
 
 ``MovieWriter`` takes pictures one at a time (an MP4 streams to disk; a GIF keeps its frames
 until the end, so it suits short drives) and renames the finished file into place on ``close``;
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from urbannav_jax.errors import UserError
+from urbannav_jax.mp4 import Mp4Writer
 
 FORMATS = ("mp4", "gif", "none")
 
@@ -43,14 +45,9 @@ class MovieWriter:
 
     def add(self, img_bgr: np.ndarray) -> None:
         if self.fmt == "mp4":
-            import cv2
-
             if self._writer is None:
-                h, w = img_bgr.shape[:2]
-                self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
-                if not self._writer.isOpened():
-                    raise MovieError(f"{self.path}: OpenCV has no mp4v encoder here; use --video gif or none")
-            self._writer.write(img_bgr)
+                self._writer = Mp4Writer(self._tmp, self.fps)
+            self._writer.add(np.ascontiguousarray(img_bgr[..., ::-1]))
         else:
             self._gif.append(np.ascontiguousarray(img_bgr[..., ::-1]))
         self.count += 1
@@ -60,7 +57,7 @@ class MovieWriter:
             self.abort()
             raise MovieError(f"{self.path}: no pictures to write")
         if self.fmt == "mp4":
-            self._writer.release()
+            self._writer.close()
         else:
             from PIL import Image
 
@@ -72,7 +69,7 @@ class MovieWriter:
 
     def abort(self) -> None:
         if self._writer is not None:
-            self._writer.release()
+            self._writer.close()
         self._tmp.unlink(missing_ok=True)
 
     def __enter__(self) -> MovieWriter:

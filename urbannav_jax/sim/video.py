@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from urbannav_jax import atomic
+from urbannav_jax.mp4 import Mp4Writer
 from urbannav_jax.sim.episodes import Episode
 from urbannav_jax.sim.rollout import EpisodeResult
 
@@ -58,7 +59,8 @@ def _frames(c, ep: Episode, res: EpisodeResult, substeps: int) -> list[np.ndarra
 
 def write_video(path: str | Path, items: list[tuple[object, Episode, EpisodeResult]], substeps: int,
                 fps: int = 4) -> Path:
-    """An MP4 (mp4v) of the episodes one after another; frames are letterboxed to one size."""
+    """An MP4 (H.264, or mp4v without PyAV: ``urbannav_jax/mp4.py``) of the episodes one after
+    another; frames are letterboxed to one size."""
     clips = [_frames(c, ep, res, substeps) for c, ep, res in items]
     h = max(f.shape[0] for clip in clips for f in clip)
     w = max(f.shape[1] for clip in clips for f in clip)
@@ -67,13 +69,13 @@ def write_video(path: str | Path, items: list[tuple[object, Episode, EpisodeResu
     with atomic.replacing(path) as tmp:
         tmp = Path(tmp)
         out = tmp.with_suffix(".mp4") if tmp.suffix != ".mp4" else tmp
-        writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        writer = Mp4Writer(out, fps)
         for clip in clips:
             for f in clip:
                 canvas = np.zeros((h, w, 3), np.uint8)
                 canvas[: f.shape[0], : f.shape[1]] = f
-                writer.write(cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
-        writer.release()
+                writer.add(canvas)
+        writer.close()
         if out != tmp:
             out.replace(tmp)
     return path
