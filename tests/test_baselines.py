@@ -55,7 +55,9 @@ def test_forward_shapes(name):
     assert policy.count_params(variables["params"]) > 0
 
 
-@pytest.mark.parametrize("name", POLICIES)
+# NoMaD's diffusion head makes its step the heaviest of the suite: end to end with the slow tests.
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "nomad_clip" else n
+                                  for n in POLICIES])
 def test_one_train_step(name):
     cfg = tiny_cfg(name)
     tx = optim.make_optimizer(cfg.optim, 10)

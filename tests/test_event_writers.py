@@ -32,6 +32,7 @@ def test_explicit_tensorboard_without_the_package_is_an_error_and_auto_falls_bac
     assert not (tmp_path / event_writers.EVENTS_DIR).exists()
 
 
+@pytest.mark.slow
 def test_training_writes_every_logged_record_as_tensorboard_scalars(tmp_path):
     from test_training import tiny_cfg
 

@@ -67,6 +67,7 @@ def test_resume_from_checkpoint_is_bit_identical(data_root, tmp_path):
     assert resumed["params_sha256"] == straight["params_sha256"]
 
 
+@pytest.mark.slow
 def test_a_resume_after_a_kill_logs_every_step_once(data_root, tmp_path):
     """A kill after the checkpoint at step 4 but with steps 5 and 6 logged: the resume cuts
     metrics.jsonl back to what it held at step 4, so each step is logged once."""
@@ -120,6 +121,7 @@ def test_resuming_under_another_config_is_a_clear_error(data_root, tmp_path):
         loop.train_and_evaluate(tiny_cfg(data_root, tmp_path, "train.steps=2", "train.name=x", "model.attn_dim=8"))
 
 
+@pytest.mark.slow  # a subprocess over eight host devices: tens of seconds
 def test_data_parallel_over_eight_devices_matches_one_device(data_root, tmp_path):
     """The same job on a mesh of 8 fake CPU devices: batch split 8 ways, gradients all-reduced."""
     import os
