@@ -95,6 +95,9 @@ class FakeVlm:
                 for k, v in (headers or {}).items():
                     self.send_header(k, v)
                 self.end_headers()
+                # Out of flight before the client can read the answer: counted after the write, a
+                # descheduled server thread overlapped the client's next request (max_in_flight 3 of 2).
+                self._finish_request()
                 try:
                     self.wfile.write(payload)
                 except (BrokenPipeError, ConnectionResetError):
@@ -105,10 +108,16 @@ class FakeVlm:
                 if self.path != "/v1/chat/completions":
                     return self._send(404, b'{"error": "not found"}')
                 behaviour = fake._next()
+                self._counted = True
                 try:
                     time.sleep(fake.delay_s)
                     self._answer(behaviour, body)
                 finally:
+                    self._finish_request()
+
+            def _finish_request(self) -> None:
+                if getattr(self, "_counted", False):
+                    self._counted = False
                     fake._done()
 
             def _answer(self, behaviour: str, body: dict) -> None:
