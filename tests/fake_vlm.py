@@ -11,6 +11,9 @@ the landmark from its prompt. Behaviours: ``good``, ``fenced`` (good, inside a `
 ``malformed`` (prose, not JSON), ``bad_box`` (a box outside the image), ``not_chat`` (HTTP 200
 without ``choices``), ``slow:S`` (good after S seconds), ``429`` (with ``Retry-After: 0``),
 ``500``, ``404``.
+
+``GET /v1/models`` lists ``vlm.models`` (the config's default model unless a test changes it;
+``None`` answers 404, as a server without that route does); it is not counted in ``requests``.
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ import re
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+from urbannav_jax.config import CurateConfig
 
 KIOSK = "blue newspaper kiosk"
 # The kiosk's box: centre at 60% of the width, height 1/4 of the image (see landmark_reply).
@@ -61,6 +66,7 @@ class FakeVlm:
         self.in_flight = 0
         self.max_in_flight = 0
         self.delay_s = 0.0  # added to every request (to see concurrency)
+        self.models: list[str] | None = [CurateConfig().vlm_model]
         self._lock = threading.Lock()
         self._server: ThreadingHTTPServer | None = None
 
@@ -102,6 +108,12 @@ class FakeVlm:
                     self.wfile.write(payload)
                 except (BrokenPipeError, ConnectionResetError):
                     pass  # the client gave up (a timeout test)
+
+            def do_GET(self):
+                if self.path != "/v1/models" or fake.models is None:
+                    return self._send(404, b'{"error": "not found"}')
+                listing = {"object": "list", "data": [{"id": m, "object": "model"} for m in fake.models]}
+                self._send(200, json.dumps(listing).encode())
 
             def do_POST(self):
                 body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))

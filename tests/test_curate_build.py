@@ -14,7 +14,7 @@ from fake_vlm import KIOSK, FakeVlm
 
 from urbannav_jax.config import CurateConfig
 from urbannav_jax.curate import build
-from urbannav_jax.curate.vlm import VlmConfigError
+from urbannav_jax.curate.vlm import VlmConfigError, VlmUnavailable
 from urbannav_jax.errors import UserError
 from urbannav_jax.official.validate import validate_dataset
 
@@ -132,6 +132,8 @@ def test_bad_inputs_fail_before_any_stage(inputs, tmp_path):
         build.build_dataset(dataclasses.replace(options, poses_dir=empty), cfg)
     with pytest.raises(VlmConfigError, match="curate.vlm_url"):
         build.build_dataset(dataclasses.replace(options, vlm_url=None), cfg)
+    with pytest.raises(VlmUnavailable, match="curate.vlm_url: cannot reach http://127.0.0.1:9/v1/models"):
+        build.build_dataset(options, cfg)  # nothing listens on port 9: no clip is cut for a VLM that is not there
     with pytest.raises(build.BuildError, match="not a directory"):
         build.main([str(tmp_path / "missing"), "--poses", str(empty), "--out", str(tmp_path / "o"), "--vlm", "http://x"])
     assert not (tmp_path / "out").exists()

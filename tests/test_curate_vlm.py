@@ -15,7 +15,15 @@ from fake_vlm import KIOSK, FakeVlm
 
 from urbannav_jax.config import CurateConfig
 from urbannav_jax.curate import annotate as an
-from urbannav_jax.curate.vlm import ReplyError, VlmClient, VlmConfigError, VlmFailure, VlmSettings, user_message
+from urbannav_jax.curate.vlm import (
+    ReplyError,
+    VlmClient,
+    VlmConfigError,
+    VlmFailure,
+    VlmSettings,
+    VlmUnavailable,
+    user_message,
+)
 from urbannav_jax.official.layout import parse_labels
 
 H, W = 90, 160
@@ -254,3 +262,39 @@ def test_annotate_cli_bad_input_is_one_line(tmp_path):
         an.main([str(tmp_path), "--vlm", "http://127.0.0.1:9"])
     with pytest.raises(VlmConfigError, match="curate.vlm_url"):
         an.main([str(tmp_path)])
+
+
+def test_an_endpoint_that_cannot_answer_fails_before_the_first_question(tmp_path):
+    data = tmp_path / "data"
+    write_walk(data / "walk_0000")
+    with FakeVlm() as vlm:
+        dead = vlm.url  # the port is closed once the server stops
+    with pytest.raises(VlmUnavailable, match=r"^curate.vlm_url: cannot reach http://127.0.0.1:\d+/v1/models \("):
+        an.annotate_dataset(data, _cfg(), url=dead, log=lambda _: None)
+    with FakeVlm() as vlm:
+        vlm.models = ["some/other-model"]
+        with pytest.raises(VlmUnavailable, match=r"curate.vlm_model: 'Qwen/Qwen2.5-VL-72B-Instruct' is not served "
+                                                 r"at .* \(it serves 'some/other-model'\)"):
+            an.annotate_dataset(data, _cfg(), url=vlm.url, log=lambda _: None)
+        assert vlm.requests == 0
+        vlm.models = None  # a server without the model list is asked the questions themselves
+        report = an.annotate_dataset(data, _cfg(), url=vlm.url, log=lambda _: None)
+        assert report.failures == 0 and vlm.requests > 0
+    assert not list((data / "walk_0000").glob("*.tmp"))
+
+
+def test_annotate_cli_with_an_unreachable_endpoint_is_one_line_and_exit_2(tmp_path):
+    import subprocess
+    import sys
+
+    data = tmp_path / "data"
+    write_walk(data / "walk_0000")
+    with FakeVlm() as vlm:
+        dead = vlm.url
+    before = sorted(p.relative_to(data) for p in data.rglob("*"))
+    proc = subprocess.run([sys.executable, "-m", "urbannav_jax.curate.annotate", str(data), "--vlm", dead],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: curate.vlm_url: cannot reach "), proc.stderr
+    assert sorted(p.relative_to(data) for p in data.rglob("*")) == before

@@ -422,6 +422,8 @@ def annotate_dataset(data_dir: str | Path, cfg: CurateConfig, *, url: str | None
         if not (data_dir / traj_id / TRAJ_DATA).is_file():
             raise AnnotateError(f"{data_dir / traj_id / TRAJ_DATA}: missing (import poses first)")
     todo = [i for i in ids if overwrite or not (data_dir / i / LABELS).is_file()]
+    if todo:
+        client.preflight()  # an endpoint that cannot answer fails here, before the first question
     done = []
     before = (client.stats.requests, client.stats.cache_hits, client.stats.retries)
     # Trajectories overlap in the pool (the next is queued while one finishes), so the workers stay

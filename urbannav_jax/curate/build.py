@@ -203,18 +203,19 @@ def stage_filter(options: BuildOptions, ids: list[str], cfg: CurateConfig, log) 
 def build_dataset(options: BuildOptions, cfg: CurateConfig, *, client=None,
                   log: Callable[[str], None] = print) -> BuildResult:
     """Run the four stages (see the module docstring); each resumes where a previous run stopped."""
-    from urbannav_jax.curate.annotate import annotate_dataset, load_prompts
-    from urbannav_jax.curate.vlm import VlmSettings
+    from urbannav_jax.curate.annotate import CACHE, annotate_dataset, load_prompts
+    from urbannav_jax.curate.vlm import VlmClient, VlmSettings
 
     inputs = find_inputs(options)
     check_options(options, inputs)
     prompts = load_prompts(options.prompts_dir or cfg.vlm_prompts_dir or None)
-    if client is None:
-        VlmSettings.from_config(cfg, options.vlm_url)  # a missing or bad URL fails before the first stage
+    if client is None:  # a missing or bad endpoint setting fails before the first stage
+        client = VlmClient(VlmSettings.from_config(cfg, options.vlm_url), options.out / CACHE)
     if cfg.detector != "hog":
         from urbannav_jax.curate.detectors import make_detector
 
         make_detector(cfg)  # a missing model or detections file too
+    client.preflight()  # and so does an endpoint that cannot answer (the last check: it asks the network)
     options.out.mkdir(parents=True, exist_ok=True)
 
     clips = stage_clips(options, inputs, cfg, log)

@@ -15,6 +15,10 @@ e.g. by vLLM) about frames sent as ``data:image/jpeg;base64,...`` URLs. Standard
   paying twice. A reply that never parsed is not cached: a later run asks again.
 - **Concurrency** is the caller's thread pool (``settings.concurrency`` workers); this client
   is thread-safe and counts what it did in :class:`ClientStats`.
+- **Preflight.** :meth:`VlmClient.preflight` asks ``GET {base}/v1/models`` once before any work:
+  an endpoint that cannot be reached, refuses the key or does not serve the configured model is
+  one line up front, not a failure per question after the whole dataset was tried. A server
+  without that route (404) or with a passing error (5xx) is left to the per-question retries.
 """
 
 from __future__ import annotations
@@ -43,6 +47,10 @@ CACHE_SCHEMA = "urbannav-vlm-cache/1"
 
 class VlmConfigError(UserError, ValueError):
     """A VLM setting that cannot work (no URL, a missing API key variable)."""
+
+
+class VlmUnavailable(UserError, RuntimeError):
+    """The endpoint cannot answer at all (unreachable, key refused, model not served)."""
 
 
 class ReplyError(ValueError):
@@ -83,6 +91,10 @@ class VlmSettings:
         base = self.url.rstrip("/")
         base = base[: -len("/v1")] if base.endswith("/v1") else base
         return f"{base}/v1/chat/completions"
+
+    @property
+    def models_endpoint(self) -> str:
+        return self.endpoint[: -len("/chat/completions")] + "/models"
 
     @classmethod
     def from_config(cls, cfg: CurateConfig, url: str | None = None) -> VlmSettings:
@@ -185,12 +197,39 @@ class VlmClient:
         wait = min(s.backoff_max_s, s.backoff_s * 2.0 ** attempt) * jitter
         return max(wait, min(requested_s, s.backoff_max_s)) if requested_s is not None else wait
 
+    def _headers(self) -> dict[str, str]:
+        headers = {"Content-Type": "application/json"}
+        if self.settings.api_key:
+            headers["Authorization"] = f"Bearer {self.settings.api_key}"
+        return headers
+
+    def preflight(self, timeout_s: float = 10.0) -> None:
+        """One ``GET /v1/models``; raises :class:`VlmUnavailable` when no question could be answered."""
+        s = self.settings
+        request = urllib.request.Request(s.models_endpoint, headers=self._headers(), method="GET")
+        try:
+            with urllib.request.urlopen(request, timeout=min(timeout_s, s.timeout_s)) as response:
+                raw = response.read()
+        except urllib.error.HTTPError as e:
+            if e.code in (401, 403):
+                raise VlmUnavailable(f"curate.vlm_api_key_env: {s.models_endpoint} refused the request "
+                                     f"(HTTP {e.code}): check the API key") from None
+            return  # no such route, or a passing server error: the questions' own retries decide
+        except (urllib.error.URLError, ConnectionError, OSError) as e:  # TimeoutError included
+            reason = getattr(e, "reason", e)
+            reason = f"no reply within {min(timeout_s, s.timeout_s)} s" if isinstance(reason, TimeoutError) else reason
+            raise VlmUnavailable(f"curate.vlm_url: cannot reach {s.models_endpoint} ({reason})") from None
+        try:
+            served = [m["id"] for m in json.loads(raw)["data"]]
+        except (ValueError, KeyError, TypeError):
+            return  # not an OpenAI model list: nothing to check the model name against
+        if served and s.model not in served:
+            listed = ", ".join(repr(m) for m in served[:5]) + (", ..." if len(served) > 5 else "")
+            raise VlmUnavailable(f"curate.vlm_model: {s.model!r} is not served at {s.url} (it serves {listed})")
+
     def _post(self, body: bytes) -> str:
         s = self.settings
-        headers = {"Content-Type": "application/json"}
-        if s.api_key:
-            headers["Authorization"] = f"Bearer {s.api_key}"
-        request = urllib.request.Request(s.endpoint, data=body, headers=headers, method="POST")
+        request = urllib.request.Request(s.endpoint, data=body, headers=self._headers(), method="POST")
         self.stats.add(requests=1)
         try:
             with urllib.request.urlopen(request, timeout=s.timeout_s) as response:
