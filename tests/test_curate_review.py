@@ -51,6 +51,42 @@ def test_pages_show_frames_boxes_instructions_and_the_path(data, tmp_path):
     assert "a.download = 'decisions-' + TRAJ + '.json'" in page and "new Blob(" in page
 
 
+def _tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_a_review_replaces_only_an_earlier_review_and_a_failure_midway_leaves_it_whole(data, tmp_path):
+    out = tmp_path / "html"
+    rv.write_review(data, out)
+    first = _tree(out)
+    assert sorted(first) == ["index.html", "review.json", "walk_0000.html"]
+    # a second trajectory whose label.json is damaged: the run fails on it, after the first page
+    write_walk(data / "walk_0002", seed=2)
+    (data / "walk_0002" / "label.json").write_text("{not json")
+    with pytest.raises(Exception, match="walk_0002"):
+        rv.write_review(data, out)
+    assert _tree(out) == first and not [p for p in tmp_path.iterdir() if p.name.startswith(".html.")]
+    (data / "walk_0002" / "label.json").unlink()
+    assert [p.name for p in rv.write_review(data, out)] == ["walk_0000.html"]  # an earlier review is replaced
+
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "index.html").write_text("<p>my own page</p>")
+    with pytest.raises(rv.ReviewError, match=r"^--out .*site: exists, is not empty and is not a review; refusing"):
+        rv.main([str(data), "--out", str(site)])
+    assert _tree(site) == {"index.html": b"<p>my own page</p>"}
+    with pytest.raises(rv.ReviewError, match=r"^--out .*walk_0000.*: exists, is not empty and is not a review"):
+        rv.main([str(data), "--out", str(data / "walk_0000")])  # the data itself is never replaced
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(rv.ReviewError, match="afile: is a file; expected an output directory"):
+        rv.main([str(data), "--out", str(tmp_path / "afile")])
+    ids = tmp_path / "ids.txt"
+    ids.write_bytes(b"walk_0000\n\xff\xfe\n")
+    with pytest.raises(rv.ReviewError, match="ids.txt: id list is not UTF-8 text"):
+        rv.main([str(data), "--out", str(tmp_path / "new"), "--ids", str(ids)])
+    assert not (tmp_path / "new").exists()
+
+
 def test_apply_review_drops_rejected_entries_and_empty_goals(data, tmp_path):
     first = LABELS["0019"][0]["prompt"]
     decisions = _decisions(tmp_path / "d.json", ("walk_0000", "0019", 0, first, "accept"),

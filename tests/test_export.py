@@ -138,7 +138,7 @@ def test_refuses_to_replace_a_non_bundle_dir(exported, tmp_path):
         export_bundle(run.path, tmp_path / "notes", onnx=False)
     assert (tmp_path / "notes" / "keep.txt").read_text() == "mine"
     (tmp_path / "file").write_text("x")
-    with pytest.raises(ExportError, match="not a directory"):
+    with pytest.raises(ExportError, match="file: is a file; expected an output directory"):
         export_bundle(run.path, tmp_path / "file", onnx=False)
 
 

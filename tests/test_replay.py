@@ -238,7 +238,7 @@ def test_an_out_that_is_not_a_replay_is_refused_before_anything_runs(small, tmp_
     mine.mkdir()
     (mine / "notes.txt").write_text("keep me")
     args = [str(small["bundle"]), "--frames", str(frames), *vision_and_goal(small, tmp_path)]
-    with pytest.raises(UserError, match=r"--out .*mine: exists, is not empty and holds no replay") as e:
+    with pytest.raises(UserError, match=r"--out .*mine: exists, is not empty and is not a replay") as e:
         replay_main([*args, "--out", str(mine)])
     assert "\n" not in str(e.value) and _digests(mine) == {"notes.txt": b"keep me"}
     (tmp_path / "afile").write_text("x")

@@ -3,7 +3,8 @@
 The one way this project writes a file that someone may read or resume from: write a hidden
 temporary file beside the target, flush it to disk, then ``os.replace`` it over the target.
 ``replacing`` is the same for writers that want a path (safetensors, ``np.savez``), and
-``replacing_dir`` the same for a whole output directory (a bundle, a replay, a run made by import).
+``replacing_dir`` the same for a whole output directory (a bundle, a replay, a run made by import),
+and ``check_replaceable_dir`` the rule a command checks before it replaces one.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import contextlib
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 
@@ -73,3 +74,18 @@ def replacing_dir(path: str | os.PathLike) -> Iterator[Path]:
             shutil.rmtree(old, ignore_errors=True)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def check_replaceable_dir(path: str | os.PathLike, is_ours: Callable[[Path], bool], *, what: str, option: str,
+                          error: Callable[[str], Exception]) -> None:
+    """Raise ``error(one line)`` unless ``path`` is new, an empty directory, or one that ``is_ours``
+    says this command wrote earlier (a bundle, a replay, a review): only those may be replaced whole.
+    Checked before any work, so a refused command has written nothing."""
+    path = Path(path)
+    if not path.exists():
+        return
+    if not path.is_dir():
+        raise error(f"{option} {path}: is a file; expected an output directory")
+    if any(path.iterdir()) and not is_ours(path):
+        raise error(f"{option} {path}: exists, is not empty and is not {what}; refusing to replace it "
+                    f"(remove it or choose another {option})")

@@ -43,6 +43,7 @@ from urbannav_jax.official.layout import (
 )
 
 DECISIONS_SCHEMA = "urbannav-review/1"
+REVIEW_SCHEMA = "urbannav-review-pages/1"
 DECISIONS = ("accept", "reject")
 
 
@@ -197,28 +198,46 @@ def trajectory_page(data_dir: Path, traj_id: str, html_dir: Path) -> str:
             f'{"".join(blocks)}<script>{_SCRIPT}</script></body></html>')
 
 
+REVIEW_MARKER = "review.json"  # what marks a folder as a review's own: only such a folder is replaced
+
+
+def is_review(html_dir: Path) -> bool:
+    try:
+        return json.loads((html_dir / REVIEW_MARKER).read_text(encoding="utf-8")).get("schema") == REVIEW_SCHEMA
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def write_review(data_dir: str | Path, html_dir: str | Path, traj_ids: Sequence[str] | None = None) -> list[Path]:
-    """One page a trajectory with a label.json (or ``traj_ids``), and ``index.html``; returns the pages."""
+    """One page a trajectory with a label.json (or ``traj_ids``), and ``index.html``; returns the pages.
+
+    ``html_dir`` is new, empty or an earlier review; the pages are made in a staging folder that
+    replaces it at the end, so a trajectory that fails midway leaves an earlier review whole.
+    """
     data_dir, html_dir = Path(data_dir), Path(html_dir)
     if not data_dir.is_dir():
         raise ReviewError(f"{data_dir}: data folder is not a directory")
+    atomic.check_replaceable_dir(html_dir, is_review, what="a review", option="--out", error=ReviewError)
     ids = list(traj_ids) if traj_ids is not None else [
         t for t in list_trajectory_ids(data_dir) if (data_dir / t / LABELS).is_file()]
-    html_dir.mkdir(parents=True, exist_ok=True)
-    rows, pages = [], []
-    for traj_id in ids:
-        page = atomic.write_text(html_dir / f"{traj_id}.html", trajectory_page(data_dir, traj_id, html_dir))
-        pages.append(page)
-        labels = _labels(data_dir, traj_id)
-        rows.append(f'<tr><td><a href="{html.escape(page.name, quote=True)}">{html.escape(traj_id)}</a></td>'
-                    f"<td>{len(labels)}</td><td>{sum(len(v) for v in labels.values())}</td></tr>")
-    atomic.write_text(html_dir / "index.html",
-                      '<!DOCTYPE html><html><head><meta charset="utf-8"><title>review</title></head><body>'
-                      f"<h1>Review: {html.escape(str(data_dir))}</h1><p>{len(ids)} trajectories. Save each page's "
-                      "decisions, then run <code>urbannav apply-review DATA_DIR decisions-*.json</code>.</p>"
-                      "<table><tr><th>trajectory</th><th>goals</th><th>instructions</th></tr>"
-                      f'{"".join(rows)}</table></body></html>')
-    return pages
+    rows, names = [], []
+    with atomic.replacing_dir(html_dir) as staging:
+        for traj_id in ids:
+            # links are made relative to html_dir, where the pages end up, not to the staging folder
+            page = atomic.write_text(staging / f"{traj_id}.html", trajectory_page(data_dir, traj_id, html_dir))
+            names.append(page.name)
+            labels = _labels(data_dir, traj_id)
+            rows.append(f'<tr><td><a href="{html.escape(page.name, quote=True)}">{html.escape(traj_id)}</a></td>'
+                        f"<td>{len(labels)}</td><td>{sum(len(v) for v in labels.values())}</td></tr>")
+        atomic.write_text(staging / "index.html",
+                          '<!DOCTYPE html><html><head><meta charset="utf-8"><title>review</title></head><body>'
+                          f"<h1>Review: {html.escape(str(data_dir))}</h1><p>{len(ids)} trajectories. Save each "
+                          "page's decisions, then run <code>urbannav apply-review DATA_DIR decisions-*.json</code>."
+                          "</p><table><tr><th>trajectory</th><th>goals</th><th>instructions</th></tr>"
+                          f'{"".join(rows)}</table></body></html>')
+        atomic.write_text(staging / REVIEW_MARKER, json.dumps({"schema": REVIEW_SCHEMA, "data_dir": str(data_dir),
+                                                               "trajectories": ids}, indent=1))
+    return [html_dir / name for name in names]
 
 
 # ----------------------------------------------------------------------------- apply
@@ -295,7 +314,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.ids is not None:
         if not args.ids.is_file():
             raise ReviewError(f"{args.ids}: no such id list")
-        ids = [line.strip() for line in args.ids.read_text(encoding="utf-8").splitlines() if line.strip()]
+        try:
+            text = args.ids.read_text(encoding="utf-8")
+        except UnicodeDecodeError as e:
+            raise ReviewError(f"{args.ids}: id list is not UTF-8 text ({e.reason} at byte {e.start})") from None
+        ids = [line.strip() for line in text.splitlines() if line.strip()]
     pages = write_review(args.data_dir, args.out, ids)
     print(f"{len(pages)} pages: open {args.out / 'index.html'}")
     return 0

@@ -70,22 +70,17 @@ class ExportResult(NamedTuple):
 # ----------------------------------------------------------------------------- checks before work
 
 
+def is_bundle(out_dir: Path) -> bool:
+    try:
+        return json.loads((out_dir / bundle.MANIFEST_FILE).read_text(encoding="utf-8")).get(
+            "format") == bundle.BUNDLE_FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def check_out_dir(out_dir: Path) -> None:
     """Refuse to replace a directory that is not a bundle (an empty one is fine)."""
-    if not out_dir.exists():
-        return
-    if not out_dir.is_dir():
-        raise ExportError(f"{out_dir}: exists and is not a directory; choose another output path")
-    if not any(out_dir.iterdir()):
-        return
-    manifest = out_dir / bundle.MANIFEST_FILE
-    try:
-        is_bundle = json.loads(manifest.read_text(encoding="utf-8")).get("format") == bundle.BUNDLE_FORMAT
-    except (OSError, ValueError, AttributeError):
-        is_bundle = False
-    if not is_bundle:
-        raise ExportError(f"{out_dir}: exists, is not empty and is not a policy bundle; refusing to replace it "
-                          "(remove it or choose another output path)")
+    atomic.check_replaceable_dir(out_dir, is_bundle, what="a policy bundle", option="OUT_DIR", error=ExportError)
 
 
 def check_options(platforms: Sequence[str], precision: str) -> tuple[str, ...]:

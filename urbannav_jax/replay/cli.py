@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
+from urbannav_jax import atomic
 from urbannav_jax import config as config_lib
 from urbannav_jax.errors import ArgumentParser, UserError
 from urbannav_jax.replay import features as features_lib
@@ -95,15 +96,10 @@ def _check(args: argparse.Namespace) -> None:
 def check_out_dir(out: Path) -> None:
     """``--out`` is new, empty, or an earlier replay (its summary.json says so), which the new
     replay replaces whole once it has finished; any other directory is someone else's."""
-    if out.exists() and not out.is_dir():
-        raise ReplayError(f"--out {out}: is a file; expected an output directory")
-    if not out.is_dir() or not any(out.iterdir()):
-        return
     from urbannav_jax.replay.loop import SUMMARY_FILE, is_replay_summary
 
-    if not is_replay_summary(out / SUMMARY_FILE):
-        raise ReplayError(f"--out {out}: exists, is not empty and holds no replay ({SUMMARY_FILE}); refusing to "
-                          "replace it (remove it or choose another --out)")
+    atomic.check_replaceable_dir(out, lambda d: is_replay_summary(d / SUMMARY_FILE),
+                                 what=f"a replay (no {SUMMARY_FILE})", option="--out", error=ReplayError)
 
 
 def text_feature_file(path: Path, d_t: int):
@@ -190,8 +186,6 @@ def main(argv: list[str] | None = None) -> int:
     nav = Navigator(policy, cfg, image_feature=image, image_input=image_input)
     nav.set_goal(goal_feature)
     print(f"replay: {drive.description}; {cfg}")
-    from urbannav_jax import atomic
-
     # everything goes to a staging directory that replaces --out at the end: a frame that turns
     # out unreadable midway leaves an earlier replay there as it was, never a mix of two
     with atomic.replacing_dir(args.out) as staging:
