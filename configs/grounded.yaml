@@ -5,7 +5,7 @@
 # Expect:   builds data/grounded/urbannav_synth (4x the default walks) on first use, trains the
 #           policy and its text-blind control for 2000 steps each, prints Table 1. Before intersection
 #           decisions the policy predicts the side of the turn from the instruction (see
-#           `python -m urbannav_jax.sim.decision_windows RUN_DIR`), which configs/small.yaml does not.
+#           `urbannav decision-windows RUN_DIR`), which configs/small.yaml does not.
 #           For the closed loop, configs/grounded_closed_loop.yaml adds the corner changes and 4x the steps.
 #
 # Why each change (docs/REFERENCE.md, "Reading the instruction at decisions"):

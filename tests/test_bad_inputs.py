@@ -318,9 +318,14 @@ def test_saved_config_is_validated_by_from_dict():
 
 
 @family("configs")
-def test_unknown_command_is_usage_and_exit_2(capsys, monkeypatch):
+def test_unknown_command_is_one_line_and_help_lists_every_command(capsys, monkeypatch):
     code, _, err = run_cli(capsys, monkeypatch, ["trian"])
-    assert code == 2 and "usage: urbannav {train," in err
+    assert code == 2 and err.strip() == "error: urbannav: unknown command 'trian' (see urbannav --help)"
+    code, out, _ = run_cli(capsys, monkeypatch, ["--help"])
+    listed = [line.split()[0] for line in out.splitlines() if line.startswith("  ")]
+    assert code == 0 and sorted(listed) == sorted(cli.COMMANDS) and len(listed) == len(cli.COMMANDS)
+    code, _, err = run_cli(capsys, monkeypatch, [])
+    assert code == 2 and err.startswith("usage: urbannav COMMAND")
 
 
 @family("configs")

@@ -172,21 +172,52 @@ def _delegate(module: str, function: str = "main"):
     return run
 
 
-COMMANDS = {"train": train_main, "tables": tables_main, "extract": extract_main, "verify": verify_main,
-            "summary": summary_main, "import-torch": import_torch_main,
-            "sweep": _delegate("urbannav_jax.training.sweep"),
-            "export": _delegate("urbannav_jax.export"),
-            "replay": _delegate("urbannav_jax.replay"),
-            "closed-loop": _delegate("urbannav_jax.sim"),
-            "benchmark": _delegate("urbannav_jax.benchmark"),
-            "plot": _delegate("urbannav_jax.plot"),
-            "merge-stores": _delegate("urbannav_jax.extract.merge"),
-            "import-poses": _delegate("urbannav_jax.curate.trajectories"),
-            "filter-report": _delegate("urbannav_jax.curate.filter"),
-            "annotate": _delegate("urbannav_jax.curate.annotate"),
-            "build-dataset": _delegate("urbannav_jax.curate.build"),
-            "review": _delegate("urbannav_jax.curate.review"),
-            "apply-review": _delegate("urbannav_jax.curate.review", "apply_main")}
+# (command, entry, one line for ``urbannav --help``), in the order a user meets them
+_TABLE = (
+    ("Train and evaluate", (
+        ("train", train_main, "train the policy and evaluate it (the main job; python train.py is the same)"),
+        ("sweep", _delegate("urbannav_jax.training.sweep"), "train a grid of configs, vmapped or one by one"),
+        ("tables", tables_main, "the benchmark tables (AOE, MAOE, ADE, MADE) of finished runs"),
+        ("plot", _delegate("urbannav_jax.plot"), "loss, learning-rate and validation curves of runs"),
+        ("summary", summary_main, "a config's parameter count by module (no weights allocated)"),
+    )),
+    ("Deploy", (
+        ("export", _delegate("urbannav_jax.export"), "a run -> a policy bundle for the robot runtime (and ONNX)"),
+        ("replay", _delegate("urbannav_jax.replay"), "drive a bundle through recorded frames or a ROS bag"),
+        ("import-torch", import_torch_main, "the authors' PyTorch checkpoint -> a run directory"),
+    )),
+    ("Build a dataset", (
+        ("build-dataset", _delegate("urbannav_jax.curate.build"),
+         "walking videos + VO poses -> clips, poses, filter, VLM annotation"),
+        ("split-video", _delegate("urbannav_jax.official.video"), "videos -> 1 FPS clips in the official layout"),
+        ("import-poses", _delegate("urbannav_jax.curate.trajectories"), "VO poses -> each clip's traj_data.txt"),
+        ("filter-report", _delegate("urbannav_jax.curate.filter"), "which clips the quality filter keeps, and why"),
+        ("annotate", _delegate("urbannav_jax.curate.annotate"), "landmarks and instructions from a VLM"),
+        ("review", _delegate("urbannav_jax.curate.review"), "HTML pages to accept or reject instructions"),
+        ("apply-review", _delegate("urbannav_jax.curate.review", "apply_main"), "apply the review's decisions"),
+        ("validate", _delegate("urbannav_jax.official.validate"), "check an official-layout dataset"),
+        ("extract", extract_main, "a dataset -> frozen CLIP/DINOv2 feature stores (sharded, resumable)"),
+        ("merge-stores", _delegate("urbannav_jax.extract.merge"), "merge the shard jobs' stores"),
+        ("verify", verify_main, "check feature stores: hashes, index tables, NaN/inf"),
+    )),
+    ("The embedded benchmark", (
+        ("closed-loop", _delegate("urbannav_jax.sim"), "run policies in the simulated city"),
+        ("benchmark", _delegate("urbannav_jax.benchmark"), "every method on the embedded benchmark"),
+        ("dagger", _delegate("urbannav_jax.sim.dagger"), "a policy's closed-loop states as training samples"),
+        ("decision-windows", _delegate("urbannav_jax.sim.decision_windows"),
+         "open-loop turns at the test walks' intersections"),
+    )),
+)
+COMMANDS = {name: entry for _, rows in _TABLE for name, entry, _ in rows}
+
+
+def usage() -> str:
+    """``urbannav --help``: every command with one line, grouped."""
+    lines = ["usage: urbannav COMMAND [ARGS ...] [--debug]   (urbannav COMMAND --help for its options)"]
+    for group, rows in _TABLE:
+        lines += ["", f"{group}:"] + [f"  {name:<17}{text}" for name, _, text in rows]
+    lines += ["", f"--debug (or {errors.DEBUG_ENV}=1) shows the traceback of an input error."]
+    return "\n".join(lines)
 
 
 TRAINING_COMMANDS = ("train", "sweep")  # the processes whose steps allocate large buffers (host_memory.py)
@@ -198,9 +229,15 @@ def main(argv: list[str] | None = None) -> None:
     if argv is None and sys.argv[1:2] and sys.argv[1] in TRAINING_COMMANDS:
         host_memory.reexec_with_huge_pages()
     argv = sys.argv[1:] if argv is None else list(argv)
-    if not argv or argv[0] not in COMMANDS:
-        print("usage: urbannav {" + ",".join(COMMANDS) + "} ... [--debug]", file=sys.stderr)
-        sys.exit(2)
+    if argv[:1] in (["-h"], ["--help"], ["help"]):
+        print(usage())
+        sys.exit(0)
+    if not argv:
+        print(usage(), file=sys.stderr)
+        sys.exit(errors.EXIT_USER_ERROR)
+    if argv[0] not in COMMANDS:
+        print(f"error: urbannav: unknown command {argv[0]!r} (see urbannav --help)", file=sys.stderr)
+        sys.exit(errors.EXIT_USER_ERROR)
     errors.run_command(COMMANDS[argv[0]], argv[1:])
 
 

@@ -238,7 +238,7 @@ class TrainConfig:
     # context, a turn ahead, the goal in view of a context frame: data/sampling.py decision_starts)
     # instead of uniformly; 0 = the authors' sampler. Evaluation sets are never reweighted.
     decision_share: float = 0.0
-    # a policy's own closed-loop states, labelled with the walkers' way (python -m urbannav_jax.sim.dagger
+    # a policy's own closed-loop states, labelled with the walkers' way (urbannav dagger
     # writes the .npz): this share of the training samples is drawn from them, the rest from the store
     dagger_samples: str = ""
     dagger_share: float = 0.0
@@ -852,7 +852,7 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
     if (t.dagger_share > 0) != bool(t.dagger_samples.strip()):
         key = "train.dagger_share" if t.dagger_share > 0 else "train.dagger_samples"
         fail(key, f"train.dagger_share={t.dagger_share} with train.dagger_samples={t.dagger_samples!r}: expected "
-             "both set (a share > 0 and the .npz of python -m urbannav_jax.sim.dagger) or neither")
+             "both set (a share > 0 and the .npz of urbannav dagger) or neither")
     if t.dagger_samples.strip() and m.fusion == "film_image" and m.policy == "urbannav":
         fail("train.dagger_samples", "train.dagger_samples holds features only, and model.fusion='film_image' reads "
              "the current frame's pixels; expected a feature fusion or no recorded samples")

@@ -172,7 +172,7 @@ class RecordedSamples(grain.sources.RandomAccessDataSource):
         path = Path(path)
         where = f"train.dagger_samples={path}"
         if not path.is_file():
-            raise StoreError(f"{where}: no such file; expected the .npz of python -m urbannav_jax.sim.dagger")
+            raise StoreError(f"{where}: no such file; expected the .npz of urbannav dagger")
         try:
             with np.load(path, allow_pickle=False) as f:
                 arrays = {k: f[k] for k in f.files}

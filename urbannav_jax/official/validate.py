@@ -23,7 +23,7 @@ trajectory in the order folder, traj_data.txt, label.json, frames, goals, images
 
 CLI::
 
-    python -m urbannav_jax.official.validate DATA_DIR --split train.pkl [--strict]
+    urbannav validate DATA_DIR --split train.pkl [--strict]
         [--report out.json] [--images header|decode|none] [--workers 8]
 
 writes ``out.json`` (the full report) and ``out.txt`` (the summary) atomically; exit status 0
@@ -272,7 +272,7 @@ def validate_dataset(root: str | os.PathLike[str], split_ids: Sequence[str] | st
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = ArgumentParser(
-        prog="python -m urbannav_jax.official.validate",
+        prog="urbannav validate",
         description="Validate an official-layout UrbanNav dataset; bad trajectories are listed.")
     parser.add_argument("data_dir", help="folder holding one sub-folder per trajectory")
     parser.add_argument("--split", help="split file (pickle or text); default: every folder")

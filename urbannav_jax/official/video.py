@@ -27,7 +27,7 @@ renamed into place only after the whole video decoded; a corrupt or truncated vi
 
 CLI::
 
-    python -m urbannav_jax.official.video VIDEO... --out DIR [--clip-seconds 120] [--fps-out 1]
+    urbannav split-video VIDEO... --out DIR [--clip-seconds 120] [--fps-out 1]
         [--min-clip-seconds 18] [--jpeg-quality 95] [--size 360x640] [--skip-existing]
 """
 
@@ -231,7 +231,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = ArgumentParser(
-        prog="python -m urbannav_jax.official.video",
+        prog="urbannav split-video",
         description="Split walking videos into clips of 1 FPS frames in the official layout.")
     parser.add_argument("videos", nargs="+", help="video files; the clip ids use the file stem")
     parser.add_argument("--out", required=True, help="output root (one folder per clip)")

@@ -1,7 +1,7 @@
 """A policy's own closed-loop states as training samples, labelled with the walk a benchmark walker
 would take from there (DAgger: Ross, Gordon and Bagnell, AISTATS 2011).
 
-    python -m urbannav_jax.sim.dagger RUN_DIR --episodes 128 --out runs/states.npz
+    urbannav dagger RUN_DIR --episodes 128 --out runs/states.npz
     python train.py --config configs/grounded.yaml train.dagger_samples=runs/states.npz train.dagger_share=0.2
 
 A policy trained on the walkers only ever sees the states walkers are in. In closed loop it comes to
@@ -179,7 +179,7 @@ def save(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> Path:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = ArgumentParser(prog="python -m urbannav_jax.sim.dagger", description=__doc__.split("\n")[0])
+    p = ArgumentParser(prog="urbannav dagger", description=__doc__.split("\n")[0])
     p.add_argument("run_dir", type=Path, help="a run trained on the embedded benchmark (urbannav_synth)")
     p.add_argument("--episodes", type=int, default=64, help="episodes per condition (normal, noisy, obstructed)")
     p.add_argument("--seed", type=int, default=SEED,

@@ -4,8 +4,8 @@ side of the turn. The walkers' turns are set by the goal landmark: a text-blind 
 guess the side from the street's layout (where a corner leaves one way open), a policy that reads
 the instruction can also find the named landmark in the views.
 
-    python -m urbannav_jax.sim.decision_windows runs/urbannav_small runs/urbannav_small_text_blind
-    python -m urbannav_jax.sim.decision_windows runs/urbannav_small --split train   # memorised?
+    urbannav decision-windows runs/urbannav_small runs/urbannav_small_text_blind
+    urbannav decision-windows runs/urbannav_small --split train   # memorised?
 
 For each run: windows (current frame i, 8 past, 8 future at 1 Hz, the goal the sampler would
 pair: the next goal event at least 11 s ahead), turn-side accuracy (sign of the lateral offset
@@ -79,7 +79,7 @@ def _by_sight(side_ok: np.ndarray, seen: np.ndarray) -> dict[str, float | None]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = ArgumentParser(prog="python -m urbannav_jax.sim.decision_windows")
+    p = ArgumentParser(prog="urbannav decision-windows")
     p.add_argument("run_dirs", type=Path, nargs="+")
     p.add_argument("--walks", type=int, default=8, help="walks per city")
     p.add_argument("--split", choices=("test_unseen", "test_seen", "train"), default="test_unseen",
