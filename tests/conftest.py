@@ -70,4 +70,4 @@ def pytest_terminal_summary(terminalreporter):
     if onnx:
         terminalreporter.write_line(
             f"{len(onnx)} ONNX export tests skipped: jax2onnx is not installed "
-            "(pip install --no-deps jax2onnx==0.17.1 runs them)")
+            "(pip install -e '.[export]' runs them)")

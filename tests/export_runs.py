@@ -19,11 +19,11 @@ from urbannav_jax.data.batch import Batch
 from urbannav_jax.models import policy
 from urbannav_jax.training.run_files import RunDir
 
-# ONNX export needs jax2onnx, which is installed apart (its metadata pins an older orbax; README,
-# "Exporting to a robot"): without it the ONNX cases skip and the JAX cases still run.
+# ONNX export needs jax2onnx (the export extra, in dev): without it the ONNX cases skip and the JAX
+# cases still run.
 HAVE_JAX2ONNX = importlib.util.find_spec("jax2onnx") is not None
 needs_jax2onnx = pytest.mark.skipif(not HAVE_JAX2ONNX, reason="jax2onnx is not installed "
-                                    "(pip install --no-deps jax2onnx==0.17.1 runs the ONNX export tests)")
+                                    "(pip install -e '.[export]' runs the ONNX export tests)")
 BACKENDS = ["jax", pytest.param("onnx", marks=needs_jax2onnx)]
 
 TINY_MODEL = dict(attn_dim=32, num_layers=1, num_heads=2, ff_factor=2, decoder_dims=(32, 16))

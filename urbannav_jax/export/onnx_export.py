@@ -11,7 +11,7 @@ import numpy as np
 from urbannav_jax import atomic
 from urbannav_jax.runtime.bundle import BundleError, TensorSpec
 
-OPSET = 17  # LayerNormalization is an ONNX op from 17 on; ONNX Runtime 1.14 and later run opset 17
+OPSET = 20  # Gelu is an ONNX op from 20 on (ONNX Runtime 1.17 and later); jax2onnx 0.12 needs 18+
 
 
 def write_onnx(path: Path, fn: Callable[..., tuple], ins: Sequence[TensorSpec], outs: Sequence[TensorSpec]) -> None:
