@@ -54,7 +54,12 @@ def train_main(argv: list[str] | None = None) -> None:
         return
     from urbannav_jax.training import experiment
 
-    experiment.run_main_job(cfg)
+    summary = experiment.run_main_job(cfg)
+    if "runs" in summary:  # finished (not preempted or stopped early)
+        from urbannav_jax import plot
+
+        for path in plot.main_job_plots([Path(r) for r in summary["runs"]]):
+            print(f"plot: {path}")
 
 
 def run_dirs(paths: list[Path]) -> list[Path]:

@@ -112,6 +112,7 @@ def run_main_job(cfg: Config) -> dict[str, Any]:
         "mode": mode,
         "methods": {m: {s: {k: v[k] for k in METRIC_KEYS} for s, v in r.items()} for m, r in rows.items()},
         "tables": [str(p) for p in written],
+        "runs": [str(loop.run_path(c)) for c in jobs.values()],  # the policy's first, then its controls'
     }
     run_files.primary_only(atomic.write_text)(run_dir / "main_job.json", json.dumps(summary, indent=2, allow_nan=True))
     print()
