@@ -153,6 +153,23 @@ def test_ordering_line_and_overlapping_neighbours():
     assert lines[0].endswith("holds") and lines[2] == "no interval (one seed) for: ViNT + CLIP / NoMaD + CLIP"
 
 
+def test_the_ordering_neighbours_get_a_paired_t_test_over_their_shared_seeds():
+    def seeds(*aoe):
+        return {s: {"test_unseen": {"AOE": v}} for s, v in enumerate(aoe)}
+
+    # UrbanNav beats LeLaN by 1, 2 and 3 degrees on seeds 0-2: t = 2 / (1 / sqrt 3) with 2 dof, whose
+    # two-sided p is 1 - t / sqrt(2 + t^2) in closed form; ViNT ran one seed only
+    per_variant = {"urbannav": seeds(4.0, 4.0, 4.0), "lelan": seeds(5.0, 6.0, 7.0), "vint_clip": seeds(8.0)}
+    lines, records = report.paired_seed_tests(per_variant)
+    t = 2 / (1 / math.sqrt(3))
+    assert records[0]["paired_t_p"] == pytest.approx(1 - t / math.sqrt(2 + t * t), rel=1e-9)
+    assert records[0]["mean_difference"] == -2.0 and records[0]["seeds"] == 3
+    assert lines[0] == f"UrbanNav vs LeLaN on test_unseen AOE: mean difference -2.00 over 3 shared seeds, paired " \
+                       f"t-test p = {1 - t / math.sqrt(2 + t * t):.3g}"
+    assert lines[1] == "LeLaN vs ViNT + CLIP on test_unseen AOE: 1 shared seed(s), no paired test"
+    assert len(records) == 2  # NoMaD did not run: no pair with it
+
+
 # ----------------------------------------------------------------------------- plan.json refusal
 
 
@@ -248,8 +265,13 @@ def test_a_tiny_benchmark_writes_its_tables_and_a_rerun_trains_nothing(tmp_path,
     assert "±" in (out / "tables" / "table1.md").read_text() and (out / "tables" / "table1.tex").is_file()
     cl = (out / "closed_loop" / "conditions_unseen.md").read_text()
     assert all(name in cl for name in ("UrbanNav", "LeLaN", "oracle"))
+    tests = json.loads((out / "closed_loop" / "significance.json").read_text())
+    lelan = tests["all"]["LeLaN"]  # against UrbanNav on the same episodes
+    assert lelan["against"] == "UrbanNav" and lelan["shared_episodes"] == lelan["episodes"] > 0
+    assert 0.0 <= lelan["mcnemar_p"] <= 1.0 and "McNemar p" in (out / "closed_loop" / "significance_all.md").read_text()
     md = (out / "benchmark.md").read_text()
     assert "## Table 1" in md and "## Closed loop" in md and "paper's ordering" in md and "CPUs" in md
+    assert "UrbanNav vs LeLaN on test_unseen AOE: mean difference" in md and "paired t-test p = " in md
     params = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/params.safetensors")}
     ckpts = sorted(str(p) for p in (out / "runs").glob("*/checkpoints/*"))
     assert len(params) == 4

@@ -242,15 +242,31 @@ def tiny_run(tmp_path_factory):
 def test_a_random_policy_runs_end_to_end_through_the_cli_deterministically(tiny_run, tmp_path):
     args = [str(tiny_run), "--episodes", "1", "--split", "seen", "--conditions", "normal", "obstructed"]
     assert main([*args, "--out", str(tmp_path / "a"), "--video", "1"]) == 0
-    assert main([*args, "--out", str(tmp_path / "b"), "--video", "0"]) == 0
+    assert main([*args, "--out", str(tmp_path / "b"), "--video", "0", "--maps", "0"]) == 0
     for name in ("conditions_seen.csv", "decisions_seen.csv", "episodes.csv"):
         assert (tmp_path / "a" / name).read_text() == (tmp_path / "b" / name).read_text()
     rows = (tmp_path / "a" / "episodes.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 3  # header + 2 episodes x (policy, random instruction, oracle)
     assert {r.split(",")[1] for r in rows[1:]} == {"tiny", "tiny (random instruction)", "oracle"}
     assert (tmp_path / "a" / "episodes.mp4").stat().st_size > 1000
+    # a map per episode of the run's own policy (2 episodes: seen x normal, obstructed), none with --maps 0
+    maps = sorted((tmp_path / "a" / "maps").glob("*.png"))
+    ids = sorted(r.split(",")[0] for r in rows[1:] if r.split(",")[1] == "tiny")
+    assert [m.stem for m in maps] == ids and not (tmp_path / "b" / "maps").exists()
+    import cv2
+
+    for m in maps:
+        img = cv2.imread(str(m))
+        walk_px = np.all(img == (220, 60, 60), axis=-1).sum()  # the agent's path and its end (BGR)
+        cross_px = np.all(img == (0, 255, 255), axis=-1).sum()  # or the cross where it collided
+        goal_px = np.all(img == (30, 30, 220), axis=-1).sum()  # the goal's circle
+        assert img.shape[0] > 100 and img.shape[1] > 100 and img.std() > 10 and goal_px > 10
+        assert walk_px + cross_px > 30, (m.name, walk_px, cross_px)
     md = (tmp_path / "a" / "conditions_seen.md").read_text()
     assert "oracle" in md and "Obstructed SR" in md
+    tests = json.loads((tmp_path / "a" / "closed_loop.json").read_text())["significance"]
+    assert tests["seen"]["oracle"]["against"] == "tiny" and tests["seen"]["oracle"]["shared_episodes"] == 2
+    assert "McNemar p" in (tmp_path / "a" / "significance.md").read_text()
 
 
 def test_bad_run_dir_is_a_one_line_user_error(tmp_path):
@@ -299,11 +315,22 @@ def test_a_pose_with_no_landmark_in_range_sees_none(enc):
 
 
 @pytest.mark.parametrize("flag, value", [("--arrival-threshold", "1.5"), ("--arrival-steps", "0"),
-                                         ("--drive-on", "soon"), ("--drive-on", "-3"), ("--mode-memory", "1.0")])
+                                         ("--drive-on", "soon"), ("--drive-on", "-3"), ("--mode-memory", "1.0"),
+                                         ("--arrival-threshold", "nan"), ("--video", "-1")])
 def test_a_bad_arrival_rule_is_refused_before_any_episode(tiny_run, tmp_path, flag, value):
     with pytest.raises(ClosedLoopError, match=flag):
         main([str(tiny_run), flag, value, "--out", str(tmp_path / "cl")])
     assert not (tmp_path / "cl").exists()
+
+
+def test_options_are_checked_before_any_policy_loads(tmp_path):
+    (tmp_path / "afile").write_text("keep")
+    missing = str(tmp_path / "no_run")  # never read: each bad option is found first
+    with pytest.raises(ClosedLoopError, match=r"^--out .*afile: is a file; expected an output directory$"):
+        main([missing, "--out", str(tmp_path / "afile")])
+    with pytest.raises(ClosedLoopError, match=r"^--mode-memory nan: expected a number in \[0, 1\)$"):
+        main([missing, "--mode-memory", "nan"])
+    assert (tmp_path / "afile").read_text() == "keep"
 
 
 class _ConstantArrival:

@@ -127,6 +127,18 @@ def run(plan: Plan, jobs: list[Job], episodes: int) -> dict[str, Any]:
             for ext, render in (("md", to_markdown), ("csv", to_csv)):
                 paths.append(atomic.write_text(out / f"{kind}_{split}.{ext}", render(table)))
             texts.append(to_markdown(table))
+    labels = list(dict.fromkeys(r.method for r in all_results))
+    if labels:  # each method against UrbanNav (or the first that drove) on the same episodes
+        from urbannav_jax.sim import significance
+
+        reference = plan_lib.URBANNAV.label if plan_lib.URBANNAV.label in labels else labels[0]
+        tests = significance.compare(eps, all_results, reference)
+        for split in tests:
+            table = significance.table(tests, split)
+            for ext, render in (("md", to_markdown), ("csv", to_csv)):
+                paths.append(atomic.write_text(out / f"significance_{split}.{ext}", render(table)))
+            texts.append(to_markdown(table))
+        paths.append(atomic.write_text(out / "significance.json", json.dumps(tests, indent=1) + "\n"))
     note = (f"{len(eps)} episodes per method ({episodes} per split and condition, seed {SEED}); "
             f"driven now: {', '.join(driven) or 'none'}; from the cache: {', '.join(cached) or 'none'}"
             + (f"; skipped: {'; '.join(skipped)}" if skipped else "") + f" ({time.perf_counter() - t0:.0f} s)")

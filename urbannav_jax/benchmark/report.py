@@ -85,6 +85,34 @@ def ordering_lines(rows: dict[str, dict], split: str = ORDER_SPLIT, metric: str 
     return lines
 
 
+def paired_seed_tests(per_variant: dict[str, dict[int, dict]], split: str = ORDER_SPLIT,
+                      metric: str = "AOE") -> tuple[list[str], list[dict]]:
+    """The ordering's neighbours compared seed by seed: every method trains on the same seeds, so the
+    per-seed differences are paired; a two-sided paired t-test (SciPy) on those. Lines and records."""
+    from scipy import stats
+
+    label_key = {v.label: v.key for v in plan_lib.TABLE1}
+    names = [n for n in plan_lib.ORDERING if label_key.get(n) in per_variant]
+    lines, records = [], []
+    for a, b in zip(names, names[1:]):
+        va, vb = per_variant[label_key[a]], per_variant[label_key[b]]
+        seeds = sorted(s for s in va if s in vb and split in va[s] and split in vb[s])
+        x = [va[s][split].get(metric, math.nan) for s in seeds]
+        y = [vb[s][split].get(metric, math.nan) for s in seeds]
+        pairs = [(u, w) for u, w in zip(x, y) if math.isfinite(u) and math.isfinite(w)]
+        record = {"a": a, "b": b, "split": split, "metric": metric, "seeds": len(pairs)}
+        if len(pairs) < 2:
+            lines.append(f"{a} vs {b} on {split} {metric}: {len(pairs)} shared seed(s), no paired test")
+        else:
+            diff = [u - w for u, w in pairs]
+            p = float(stats.ttest_rel([u for u, _ in pairs], [w for _, w in pairs]).pvalue) if any(diff) else 1.0
+            record |= {"mean_difference": sum(diff) / len(diff), "paired_t_p": p}
+            lines.append(f"{a} vs {b} on {split} {metric}: mean difference {record['mean_difference']:+.2f} over "
+                         f"{len(pairs)} shared seeds, paired t-test p = {p:.3g}")
+        records.append(record)
+    return lines, records
+
+
 def _write_table(out_dir: Path, name: str, table: tables.Table) -> list[Path]:
     rendered = {out_dir / f"{name}.{ext}": render(table)
                 for ext, render in (("md", tables.to_markdown), ("csv", tables.to_csv), ("tex", tables.to_latex))}
@@ -125,7 +153,8 @@ def write_report(plan: Plan, jobs: list[Job], parts: tuple[str, ...], results: d
         t1 = tables.table1(rows, caption=cap["table1"])
         written += _write_table(out, "table1", t1)
         sections["table1"] = tables.to_markdown(t1)
-        sections["ordering"] = ordering_lines(rows)
+        tests, sections["ordering_tests"] = paired_seed_tests(per_variant)
+        sections["ordering"] = ordering_lines(rows) + tests
         for line in sections["ordering"]:
             print(line, flush=True)
         print("\n" + sections["table1"], flush=True)

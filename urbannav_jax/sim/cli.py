@@ -23,6 +23,7 @@ import numpy as np
 from urbannav_jax import atomic
 from urbannav_jax.errors import ArgumentParser, UserError
 from urbannav_jax.sim import episodes as episodes_lib
+from urbannav_jax.sim import significance
 from urbannav_jax.sim.agents import PEDESTRIAN_RULES, OracleDriver, PolicyDriver, RunPolicy, SimConfig
 from urbannav_jax.sim.rollout import EpisodeResult, run_episode
 from urbannav_jax.sim.scoring import breakdown, conditions_table, decisions_table, to_json
@@ -143,6 +144,8 @@ def _parser() -> argparse.ArgumentParser:
                         "follows the best of the path scores filtered over the steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--video", type=int, default=4, help="episodes drawn into episodes.mp4 (0: none)")
+    p.add_argument("--maps", type=int, default=None,
+                   help="episodes of the run's own policy drawn as maps/<episode>.png (default: all; 0: none)")
     p.add_argument("--out", type=Path, default=None)
     return p
 
@@ -151,6 +154,21 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.episodes < 1:
         raise ClosedLoopError(f"--episodes {args.episodes}: expected an integer >= 1")
+    if not 0.0 <= args.arrival_threshold < 1.0:
+        raise ClosedLoopError(f"--arrival-threshold {args.arrival_threshold}: expected a probability in [0, 1)")
+    if args.arrival_steps < 1:
+        raise ClosedLoopError(f"--arrival-steps {args.arrival_steps}: expected an integer >= 1")
+    if args.drive_on not in ("auto", "label") and not (args.drive_on.isdigit() and int(args.drive_on) >= 0):
+        raise ClosedLoopError(f"--drive-on {args.drive_on}: expected auto, label or an integer >= 0")
+    if not 0.0 <= args.mode_memory < 1.0:
+        raise ClosedLoopError(f"--mode-memory {args.mode_memory}: expected a number in [0, 1)")
+    if args.video < 0:
+        raise ClosedLoopError(f"--video {args.video}: expected a number of episodes >= 0")
+    if args.maps is not None and args.maps < 0:
+        raise ClosedLoopError(f"--maps {args.maps}: expected a number of episodes >= 0")
+    out = args.out or args.run_dir / "closed_loop"
+    if out.exists() and not out.is_dir():
+        raise ClosedLoopError(f"--out {out}: is a file; expected an output directory")
     policy, cfg = load_policy(args.run_dir)
     others = [(path, *load_policy(path)) for path in args.compare]
     for path, _, c in others:
@@ -164,17 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     methods += [Method(c.train.name or path.name, p) for path, p, c in others]
     if not args.no_oracle:
         methods.append(Method("oracle", None))
-    if not 0.0 <= args.arrival_threshold < 1.0:
-        raise ClosedLoopError(f"--arrival-threshold {args.arrival_threshold}: expected a probability in [0, 1)")
-    if args.arrival_steps < 1:
-        raise ClosedLoopError(f"--arrival-steps {args.arrival_steps}: expected an integer >= 1")
-    if args.drive_on not in ("auto", "label") and not (args.drive_on.isdigit() and int(args.drive_on) >= 0):
-        raise ClosedLoopError(f"--drive-on {args.drive_on}: expected auto, label or an integer >= 0")
-    if not 0.0 <= args.mode_memory < 1.0:
-        raise ClosedLoopError(f"--mode-memory {args.mode_memory}: expected a number in [0, 1)")
     sim = SimConfig(pedestrian_collisions=args.pedestrian_collisions, arrival_threshold=args.arrival_threshold,
                     arrival_steps=args.arrival_steps, mode_memory=args.mode_memory)
-    out = args.out or args.run_dir / "closed_loop"
     t0 = time.perf_counter()
     enc = Encoders.of(cfg.synth)
     calibration = {}
@@ -185,8 +194,8 @@ def main(argv: list[str] | None = None) -> int:
                 calibration[key] = drive_on_steps(m.policy, args.drive_on, enc, sim)
             m.drive_on = calibration[key][0]
     drive_on = {m.name: calibration[id(m.policy)][1] for m in methods if m.policy is not None}
-    for name, rep in drive_on.items():
-        print(f"  {name}: drive on {rep['drive_on']}" + (f" steps after the arrival rule fires (fired on "
+    for method_name, rep in drive_on.items():  # not `name`: that is the run's own, used below
+        print(f"  {method_name}: drive on {rep['drive_on']}" + (f" steps after the arrival rule fires (fired on "
               f"{rep['fired']} of {rep['approaches']} training-walk approaches)" if "fired" in rep else ""), flush=True)
     eps = [e for split in args.split for cond in args.conditions
            for e in episodes_lib.episode_set(cfg.synth, split, cond, args.episodes, args.seed)]
@@ -200,18 +209,29 @@ def main(argv: list[str] | None = None) -> int:
             atomic.write_text(out / f"{kind}_{split}.csv", to_csv(table))
             print(to_markdown(table))
     atomic.write_text(out / "episodes.csv", episodes_csv(eps, results))
+    tests = significance.compare(eps, results, reference=name)
+    atomic.write_text(out / "significance.md", "\n\n".join(to_markdown(significance.table(tests, s))
+                                                             for s in tests) + "\n")
     report = {"run_dir": str(args.run_dir), "compare": [str(p) for p in args.compare], "seed": args.seed,
               "episodes_per_condition": args.episodes, "splits": args.split, "conditions": args.conditions,
-              "sim": dataclasses.asdict(sim), "drive_on": drive_on, "scores": to_json(bd),
+              "sim": dataclasses.asdict(sim), "drive_on": drive_on, "scores": to_json(bd), "significance": tests,
               "wall_s": round(wall, 2), "wall_s_per_episode_run": round(wall / max(len(results), 1), 3)}
     atomic.write_text(out / "closed_loop.json", json.dumps(report, indent=2, sort_keys=True) + "\n")
+    by_id = {e.episode_id: e for e in eps}
+    own = [r for r in results if r.method == name]
+
+    def drawn(picks):
+        return [(episodes_lib.city(cfg.synth, by_id[r.episode_id].split, by_id[r.episode_id].city_index),
+                 by_id[r.episode_id], r) for r in picks]
+
     if args.video > 0:
         from urbannav_jax.sim.video import write_video
 
-        by_id = {e.episode_id: e for e in eps}
-        picks = [r for r in results if r.method == name][: args.video]
-        items = [(episodes_lib.city(cfg.synth, by_id[r.episode_id].split, by_id[r.episode_id].city_index),
-                  by_id[r.episode_id], r) for r in picks]
-        write_video(out / "episodes.mp4", items, sim.substeps)
+        write_video(out / "episodes.mp4", drawn(own[: args.video]), sim.substeps)
+    if args.maps != 0:
+        from urbannav_jax.sim.video import write_maps
+
+        maps = write_maps(out / "maps", drawn(own if args.maps is None else own[: args.maps]))
+        print(f"{len(maps)} episode maps in {out / 'maps'}")
     print(f"wrote {out} ({wall:.1f} s, {wall / max(len(results), 1):.2f} s per episode run)")
     return 0

@@ -1,5 +1,7 @@
-"""Top-view animations of episodes (OpenCV): the city's blocks, landmarks, the planned route, the
-goal landmark, pedestrians and the agent's path so far."""
+"""Top views of episodes (OpenCV): the city's blocks, landmarks, the planned route, the goal
+landmark, pedestrians and the agent's path. ``write_video``: an animation of several episodes;
+``write_maps``: one PNG a episode, the whole walk at once (where it started, where it ended, a
+cross where it collided) with its outcome."""
 
 from __future__ import annotations
 
@@ -17,7 +19,8 @@ _PAD_M = 25.0  # metres around the route and the path
 _PX_PER_M = 4.0
 
 
-def _frames(c, ep: Episode, res: EpisodeResult, substeps: int) -> list[np.ndarray]:
+def _base(c, ep: Episode, res: EpisodeResult):
+    """The static map (blocks, landmarks, route, goal) and its metres -> pixels function."""
     pts = np.concatenate([ep.route, res.path, ep.goal_xz[None]])
     lo, hi = pts.min(0) - _PAD_M, pts.max(0) + _PAD_M
     w, h = (int(v) for v in np.ceil((hi - lo) * _PX_PER_M))
@@ -40,6 +43,11 @@ def _frames(c, ep: Episode, res: EpisodeResult, substeps: int) -> list[np.ndarra
     cv2.polylines(base, [px(ep.route)], False, (80, 200, 80), 2)
     g = px(ep.goal_xz)
     cv2.circle(base, tuple(map(int, g)), 6, (30, 30, 220), 2)
+    return base, px
+
+
+def _frames(c, ep: Episode, res: EpisodeResult, substeps: int) -> list[np.ndarray]:
+    base, px = _base(c, ep, res)
     frames = []
     step = max(substeps // 2, 1)  # two frames per simulated second
     for k in range(0, len(res.path), step):
@@ -79,3 +87,35 @@ def write_video(path: str | Path, items: list[tuple[object, Episode, EpisodeResu
         if out != tmp:
             out.replace(tmp)
     return path
+
+
+def episode_map(c, ep: Episode, res: EpisodeResult) -> np.ndarray:
+    """One picture of an episode: the whole path (start: a square, end: a dot, or a cross where it
+    collided), the goal circled, the outcome and path length written at the top."""
+    img, px = _base(c, ep, res)
+    path = px(res.path)
+    cv2.polylines(img, [path], False, (220, 60, 60), 2)
+    x0, y0 = (int(v) for v in path[0])
+    cv2.rectangle(img, (x0 - 4, y0 - 4), (x0 + 4, y0 + 4), (255, 255, 255), 2)
+    x1, y1 = (int(v) for v in path[-1])
+    if res.collision:
+        cv2.line(img, (x1 - 7, y1 - 7), (x1 + 7, y1 + 7), (0, 255, 255), 3)
+        cv2.line(img, (x1 - 7, y1 + 7), (x1 + 7, y1 - 7), (0, 255, 255), 3)
+    else:
+        cv2.circle(img, (x1, y1), 5, (220, 60, 60), -1)
+    cv2.putText(img, f"{res.method} {ep.episode_id}", (5, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+    cv2.putText(img, f"{res.outcome}, {res.path_m:.0f} m walked ({res.shortest_m:.0f} m shortest)", (5, 30),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 0), 1)
+    return img
+
+
+def write_maps(folder: str | Path, items: list[tuple[object, Episode, EpisodeResult]]) -> list[Path]:
+    """``<folder>/<episode>.png`` for each (city, episode, result); each file written atomically."""
+    folder = Path(folder)
+    paths = []
+    for c, ep, res in items:
+        ok, png = cv2.imencode(".png", episode_map(c, ep, res))
+        if not ok:
+            raise RuntimeError(f"OpenCV could not encode the map of {ep.episode_id} as PNG")
+        paths.append(atomic.write_bytes(folder / f"{ep.episode_id}.png", png.tobytes()))
+    return paths
