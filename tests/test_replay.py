@@ -431,7 +431,37 @@ def test_image_messages_of_every_supported_encoding_decode_to_rgb():
     assert np.array_equal(message_to_rgb(msg("mono8", mono, 3)), np.repeat(mono, 3, axis=2))
     png = cv2.imencode(".png", rgb[..., ::-1])[1].tobytes()
     assert np.array_equal(message_to_rgb(SimpleNamespace(format="png", data=png)), rgb)
-    with pytest.raises(ImageMessageError, match="16UC1"):
-        message_to_rgb(msg("16UC1", rgb, 9))
+    with pytest.raises(ImageMessageError, match=r"^sensor_msgs/Image 3x2 16UC1: cannot convert to RGB"):
+        message_to_rgb(msg("16UC1", rgb, 9))  # a depth image: one channel of no colour space
+    with pytest.raises(ImageMessageError, match=r"^sensor_msgs/Image encoding 'yuv444' is not supported"):
+        message_to_rgb(msg("yuv444", rgb, 9))
+    with pytest.raises(ImageMessageError, match="step 8 and .* do not hold 2 rows of 9 bytes"):
+        message_to_rgb(msg("rgb8", rgb[:, :2], 8))
     with pytest.raises(ImageMessageError, match="cannot decode"):
         message_to_rgb(SimpleNamespace(format="jpeg", data=b"not a jpeg"))
+
+
+def test_16_bit_bayer_and_yuv_camera_encodings_decode_as_opencv_converts_them():
+    from types import SimpleNamespace
+
+    from urbannav_jax.replay.ros_images import message_to_rgb
+
+    rng = np.random.default_rng(0)
+    h, w = 4, 6
+
+    def msg(enc, a, pad=0):
+        rows = a.reshape(a.shape[0], -1).view(np.uint8)
+        data = np.pad(rows, ((0, 0), (0, pad)))
+        return SimpleNamespace(height=h, width=w, encoding=enc, step=data.shape[1], is_bigendian=0,
+                               data=data.reshape(-1).tobytes())
+
+    mono16 = rng.integers(0, 65536, (h, w), dtype=np.uint16)
+    want = np.repeat((mono16 * (255.0 / 65535.0)).astype(np.uint8)[..., None], 3, axis=2)
+    assert np.array_equal(message_to_rgb(msg("mono16", mono16, pad=4)), want)
+    rgb16 = rng.integers(0, 65536, (h, w, 3), dtype=np.uint16)
+    assert np.array_equal(message_to_rgb(msg("bgr16", rgb16)), (rgb16[..., ::-1] * (255.0 / 65535.0)).astype(np.uint8))
+    bayer = rng.integers(0, 256, (h, w), dtype=np.uint8)
+    # ROS names the pattern from the top-left pixel, OpenCV from the second row's second pixel
+    assert np.array_equal(message_to_rgb(msg("bayer_rggb8", bayer, pad=2)), cv2.cvtColor(bayer, cv2.COLOR_BayerBG2RGB))
+    uyvy = rng.integers(0, 256, (h, w, 2), dtype=np.uint8)
+    assert np.array_equal(message_to_rgb(msg("yuv422", uyvy)), cv2.cvtColor(uyvy, cv2.COLOR_YUV2RGB_UYVY))
