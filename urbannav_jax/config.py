@@ -253,8 +253,9 @@ class TrainConfig:
     controls: tuple[Control, ...] = field(default=(), metadata=_RESUMABLE)  # the main job also trains these
     progress: bool = field(default=True, metadata=_RESUMABLE)
     # Besides metrics.jsonl (always written): "tensorboard" event files in <run>/tensorboard/
-    # (the tensorboard extra), "auto" = those when tensorboardX is installed, "jsonl" = none.
-    log_to: Literal["auto", "jsonl", "tensorboard"] = field(default="auto", metadata=_RESUMABLE)
+    # (the tensorboard extra), "auto" = those when tensorboardX is installed, "wandb" = a W&B run in
+    # <run>/wandb/, offline unless WANDB_MODE is set (the wandb extra), "jsonl" = none.
+    log_to: Literal["auto", "jsonl", "tensorboard", "wandb"] = field(default="auto", metadata=_RESUMABLE)
     # devices of the mesh's "fsdp" axis: params and Adam moments are sharded over them, the batch over
     # all devices; the "data" axis gets the rest (device count / fsdp). 1 = plain data parallel. The
     # checkpoint restores onto any layout, so a resumed run may change it (urbannav_jax/training/distributed.py)

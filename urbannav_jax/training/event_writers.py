@@ -1,10 +1,16 @@
-"""Where a run's records go besides ``metrics.jsonl``: TensorBoard event files (``train.log_to``).
+"""Where a run's records go besides ``metrics.jsonl``: TensorBoard or Weights & Biases (``train.log_to``).
 
 ``metrics.jsonl`` is the run's own record (resume cuts it back, tools read it) and is always
 written. ``train.log_to=tensorboard`` also writes every record as scalars into
 ``<run>/tensorboard/`` through tensorboardX (the ``tensorboard`` extra; it needs no TensorFlow),
 so ``tensorboard --logdir runs/`` shows every run, a sweep's members included. ``auto`` (the
 default) does so when tensorboardX is installed, ``jsonl`` never.
+
+``train.log_to=wandb`` logs the same scalars to Weights & Biases (the ``wandb`` extra) in
+**offline** mode unless ``WANDB_MODE`` says otherwise: the run lands in ``<run>/wandb/`` and
+``wandb sync`` uploads it later, so training never waits on a network or an account. The W&B run
+id is the run directory's, so a resumed run continues the same W&B run; its steps past the
+restored checkpoint were logged once already, and W&B keeps the first.
 
 A record ``{"step": 100, "split": "train", "loss": 0.4, ...}`` becomes the scalars
 ``train/loss`` ... at step 100; non-numeric values are skipped.
@@ -37,10 +43,21 @@ def tensorboard_available() -> bool:
 
 
 def check_log_to(log_to: str) -> None:
-    """Before any work: an explicit ``tensorboard`` needs tensorboardX."""
+    """Before any work: an explicit ``tensorboard`` needs tensorboardX, ``wandb`` wandb."""
     if log_to == "tensorboard" and not tensorboard_available():
         raise LogToError("train.log_to=tensorboard: tensorboardX is not installed "
                          "(pip install 'urbannav-jax[tensorboard]'), or set train.log_to=jsonl")
+    if log_to == "wandb" and importlib.util.find_spec("wandb") is None:
+        raise LogToError("train.log_to=wandb: wandb is not installed (pip install 'urbannav-jax[wandb]'), "
+                         "or set train.log_to=jsonl")
+
+
+def scalars(record: dict[str, Any]) -> dict[str, float]:
+    """A record's finite numbers as ``split/key`` scalars (the step and the split are not scalars)."""
+    split = record.get("split", "train")
+    return {f"{split}/{k}": float(v) for k, v in record.items()
+            if k not in ("step", "split") and not isinstance(v, bool) and isinstance(v, (int, float))
+            and math.isfinite(v)}
 
 
 class TensorBoardWriter:
@@ -54,22 +71,47 @@ class TensorBoardWriter:
         self._writer = SummaryWriter(logdir=str(directory), purge_step=purge_step, flush_secs=30)
 
     def write(self, record: dict[str, Any]) -> None:
-        step, split = record.get("step"), record.get("split", "train")
+        step = record.get("step")
         if not isinstance(step, int):
             return
-        for key, value in record.items():
-            if key in ("step", "split") or isinstance(value, bool) or not isinstance(value, (int, float)):
-                continue
-            if math.isfinite(value):
-                self._writer.add_scalar(f"{split}/{key}", float(value), step)
+        for tag, value in scalars(record).items():
+            self._writer.add_scalar(tag, value, step)
         self._writer.flush()  # records come every log_every steps: a crash loses none of them
 
     def close(self) -> None:
         self._writer.close()
 
 
-def open_event_writers(log_to: str, run_path: Path, purge_step: int | None = None) -> list[EventWriter]:
+class WandbWriter:
+    """Scalars of each record to a W&B run kept in ``<run>/wandb/`` (offline unless WANDB_MODE is set)."""
+
+    def __init__(self, run_path: Path, config: dict[str, Any] | None = None):
+        import hashlib
+        import os
+
+        import wandb
+
+        run_path = Path(run_path)
+        run_id = hashlib.sha256(str(run_path.resolve()).encode()).hexdigest()[:16]
+        self._run = wandb.init(project=os.environ.get("WANDB_PROJECT", "urbannav-jax"), name=run_path.name,
+                               id=run_id, resume="allow", dir=str(run_path), config=config,
+                               mode=os.environ.get("WANDB_MODE", "offline"), reinit="create_new")
+
+    def write(self, record: dict[str, Any]) -> None:
+        step = record.get("step")
+        values = scalars(record)
+        if isinstance(step, int) and values:
+            self._run.log(values, step=step)
+
+    def close(self) -> None:
+        self._run.finish()
+
+
+def open_event_writers(log_to: str, run_path: Path, purge_step: int | None = None,
+                       config: dict[str, Any] | None = None) -> list[EventWriter]:
     check_log_to(log_to)
+    if log_to == "wandb":
+        return [WandbWriter(run_path, config)]
     if log_to == "tensorboard" or (log_to == "auto" and tensorboard_available()):
         return [TensorBoardWriter(run_path / EVENTS_DIR, purge_step)]
     return []

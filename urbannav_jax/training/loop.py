@@ -401,7 +401,8 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     if logged is not None:
         run.rewind_log(logged)
     if distributed.is_primary():
-        run.event_writers = event_writers.open_event_writers(cfg.train.log_to, run.path, purge_step=start + 1)
+        run.event_writers = event_writers.open_event_writers(cfg.train.log_to, run.path, purge_step=start + 1,
+                                                             config=dataclasses.asdict(cfg))
 
     # The text-blind control's batches get their zero instruction here, on the host, so that it
     # runs (and reuses) the policy's very program.
