@@ -6,6 +6,7 @@ import io
 import json
 import math
 
+import numpy as np
 import pytest
 
 from urbannav_jax import cli, tables
@@ -170,6 +171,42 @@ def test_the_ordering_neighbours_get_a_paired_t_test_over_their_shared_seeds():
     assert len(records) == 2  # NoMaD did not run: no pair with it
 
 
+def test_the_tables_as_figures_read_back_panel_by_panel(tmp_path):
+    pytest.importorskip("matplotlib")
+    from types import SimpleNamespace
+
+    import matplotlib.image
+
+    from urbannav_jax.benchmark import figures
+    from urbannav_jax.sim import significance
+
+    blue, orange = np.array([0.122, 0.467, 0.706]), np.array([1.0, 0.498, 0.055])  # tab:blue, tab:orange
+
+    def share(panel, colour):
+        return float(np.mean(np.all(np.abs(panel - colour) < 0.06, axis=-1)))
+
+    rows = {"UrbanNav": {"test_seen": {"AOE": Estimate(4.0, 0.2), "ADE": Estimate(0.44, 0.01)},
+                        "test_unseen": {"AOE": Estimate(4.1, 0.3), "ADE": Estimate(0.45, 0.02)}},
+            "Constant velocity": {"test_seen": {"AOE": 10.9, "ADE": 0.99}, "test_unseen": {"AOE": 10.8, "ADE": 0.98}}}
+    img = matplotlib.image.imread(figures.table1_figure(tmp_path / "t1.png", rows))[..., :3]
+    assert img.shape == (400, 1000, 3)
+    for half in (img[:, :500], img[:, 500:]):  # AOE, ADE: a bar of each split in each panel
+        assert share(half, blue) > 0.01 and share(half, orange) > 0.01
+    rows3 = {"UrbanNav": {"film": True, "hallucination": True, "metrics": {"AOE": Estimate(4.1, 0.3),
+                                                                          "ADE": Estimate(0.45, 0.02)}},
+             "Neither": {"film": False, "hallucination": False, "metrics": {"AOE": Estimate(5.0, math.nan),
+                                                                           "ADE": Estimate(0.5, math.nan)}}}
+    img = matplotlib.image.imread(figures.table3_figure(tmp_path / "t3.png", rows3))[..., :3]
+    assert img.shape == (380, 900, 3) and share(img[:, :450], blue) > 0.01 and share(img[:, 450:], blue) > 0.01
+
+    eps = [SimpleNamespace(episode_id=f"e{i}", split="seen" if i < 4 else "unseen") for i in range(8)]
+    results = [SimpleNamespace(method=m, episode_id=e.episode_id, success=(i % k == 0))
+               for m, k in (("UrbanNav", 2), ("oracle", 1)) for i, e in enumerate(eps)]
+    img = matplotlib.image.imread(figures.success_figure(tmp_path / "sr.png",
+                                                         significance.compare(eps, results, "UrbanNav")))[..., :3]
+    assert img.shape[0] == 400 and share(img, blue) > 0.01 and share(img, orange) > 0.01
+
+
 # ----------------------------------------------------------------------------- plan.json refusal
 
 
@@ -272,6 +309,8 @@ def test_a_tiny_benchmark_writes_its_tables_and_a_rerun_trains_nothing(tmp_path,
     md = (out / "benchmark.md").read_text()
     assert "## Table 1" in md and "## Closed loop" in md and "paper's ordering" in md and "CPUs" in md
     assert "UrbanNav vs LeLaN on test_unseen AOE: mean difference" in md and "paired t-test p = " in md
+    assert "![Table 1](tables/table1.png)" in md and (out / "tables" / "table1.png").stat().st_size > 5000
+    assert "![Closed-loop success](closed_loop/success.png)" in md and (out / "closed_loop" / "success.png").is_file()
     params = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/params.safetensors")}
     ckpts = sorted(str(p) for p in (out / "runs").glob("*/checkpoints/*"))
     assert len(params) == 4

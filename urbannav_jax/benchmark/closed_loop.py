@@ -139,6 +139,10 @@ def run(plan: Plan, jobs: list[Job], episodes: int) -> dict[str, Any]:
                 paths.append(atomic.write_text(out / f"significance_{split}.{ext}", render(table)))
             texts.append(to_markdown(table))
         paths.append(atomic.write_text(out / "significance.json", json.dumps(tests, indent=1) + "\n"))
+        from urbannav_jax.benchmark import figures
+
+        if figures.available():
+            paths.append(figures.success_figure(out / figures.SUCCESS_FILE, tests))
     note = (f"{len(eps)} episodes per method ({episodes} per split and condition, seed {SEED}); "
             f"driven now: {', '.join(driven) or 'none'}; from the cache: {', '.join(cached) or 'none'}"
             + (f"; skipped: {'; '.join(skipped)}" if skipped else "") + f" ({time.perf_counter() - t0:.0f} s)")

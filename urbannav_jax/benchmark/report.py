@@ -141,17 +141,22 @@ def constant_velocity_rows(plan: Plan) -> dict:
 def write_report(plan: Plan, jobs: list[Job], parts: tuple[str, ...], results: dict[str, dict],
                  episodes: int) -> list[Path]:
     """Tables, ordering, scaling, closed loop: every output but benchmark.md. Returns the paths."""
-    from urbannav_jax.benchmark import closed_loop, scaling
+    from urbannav_jax.benchmark import closed_loop, figures, scaling
 
     per_variant = seed_metrics(jobs, results, plan.base.eval.mode)
     cap = captions(plan)
     written: list[Path] = []
     out = plan.out / TABLES_DIR
     sections: dict[str, Any] = {}
+    if not figures.available() and ({"table1", "table3"} & set(parts)):
+        sections["figures_note"] = "no table figures: matplotlib is not installed (pip install -e '.[plots]')"
+        print(f"warning: {sections['figures_note']}", flush=True)
     if "table1" in parts:
         rows = table1_rows(per_variant, constant_velocity_rows(plan))
         t1 = tables.table1(rows, caption=cap["table1"])
         written += _write_table(out, "table1", t1)
+        if figures.available():
+            written.append(figures.table1_figure(out / figures.TABLE1_FILE, rows))
         sections["table1"] = tables.to_markdown(t1)
         tests, sections["ordering_tests"] = paired_seed_tests(per_variant)
         sections["ordering"] = ordering_lines(rows) + tests
@@ -159,8 +164,11 @@ def write_report(plan: Plan, jobs: list[Job], parts: tuple[str, ...], results: d
             print(line, flush=True)
         print("\n" + sections["table1"], flush=True)
     if "table3" in parts:
-        t3 = tables.table3(table3_rows(per_variant), caption=cap["table3"])
+        rows3 = table3_rows(per_variant)
+        t3 = tables.table3(rows3, caption=cap["table3"])
         written += _write_table(out, "table3", t3)
+        if figures.available() and rows3:
+            written.append(figures.table3_figure(out / figures.TABLE3_FILE, rows3))
         sections["table3"] = tables.to_markdown(t3)
         print(sections["table3"], flush=True)
     if "scaling" in parts:
@@ -193,8 +201,14 @@ def write_markdown(plan: Plan, parts: tuple[str, ...], summary: dict) -> Path:
              f"baselines at {plan.baseline_size} sizes, metrics in `{plan.base.eval.mode}` mode.", ""]
     if "table1" in sections:
         lines += ["## Table 1", "", sections["table1"], *[f"- {x}" for x in sections["ordering"]], ""]
+        if (plan.out / TABLES_DIR / "table1.png").is_file():
+            lines += [f"![Table 1]({TABLES_DIR}/table1.png)", ""]
     if "table3" in sections:
         lines += ["## Table 3 (ablation, test unseen)", "", sections["table3"], ""]
+        if (plan.out / TABLES_DIR / "table3.png").is_file():
+            lines += [f"![Table 3]({TABLES_DIR}/table3.png)", ""]
+    if sections.get("figures_note"):
+        lines += [sections["figures_note"], ""]
     if "scaling" in sections:
         s = sections["scaling"]
         lines += ["## Data scaling", "", s["table"], "",
@@ -204,6 +218,8 @@ def write_markdown(plan: Plan, parts: tuple[str, ...], summary: dict) -> Path:
         lines += ["## Closed loop (seed 0 of each method)", "", c["note"], ""]
         for text in c["tables"]:
             lines += [text, ""]
+        if (plan.out / "closed_loop" / "success.png").is_file():
+            lines += ["![Closed-loop success](closed_loop/success.png)", ""]
     lines += ["## Wall time", ""]
     for inv in summary["invocations"]:
         lines.append(f"- invocation {inv['started_utc']}: {inv.get('wall_s', 0):.0f} s, {inv.get('stopped', '?')}, "
