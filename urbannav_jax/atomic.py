@@ -17,6 +17,20 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 
+def _umask() -> int:
+    # os.umask can only be read by setting it; done once, at import, before any thread writes
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+# mkstemp / mkdtemp create 0600 files and 0700 folders; what this module writes gets the modes an
+# ordinary open() or mkdir() would give under the process's umask (a bundle copied to a robot's
+# user, review pages served by a web server, a run shared with a group).
+_UMASK = _umask()
+FILE_MODE, DIR_MODE = 0o666 & ~_UMASK, 0o777 & ~_UMASK
+
+
 @contextlib.contextmanager
 def replacing(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; when the block succeeds it replaces ``path``.
@@ -31,6 +45,7 @@ def replacing(path: str | os.PathLike) -> Iterator[Path]:
         yield Path(tmp)
         with open(tmp, "rb+") as f:  # whatever wrote it, its bytes are on disk before the rename
             os.fsync(f.fileno())
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
@@ -60,6 +75,7 @@ def replacing_dir(path: str | os.PathLike) -> Iterator[Path]:
     staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield staging
+        os.chmod(staging, DIR_MODE)
         old = None
         if path.exists():
             old = path.with_name(f".{path.name}.old-{os.getpid()}")
