@@ -207,6 +207,13 @@ def test_the_tables_as_figures_read_back_panel_by_panel(tmp_path):
     assert img.shape[0] == 400 and share(img, blue) > 0.01 and share(img, orange) > 0.01
 
 
+def test_an_out_that_is_a_file_is_one_line_and_kept(tmp_path):
+    (tmp_path / "afile").write_text("keep")
+    with pytest.raises(BenchmarkError, match=r"^--out .*afile: is a file; expected the benchmark's output folder$"):
+        runner.main(["--out", str(tmp_path / "afile"), "--steps", "2"])
+    assert (tmp_path / "afile").read_text() == "keep"
+
+
 # ----------------------------------------------------------------------------- plan.json refusal
 
 

@@ -354,3 +354,12 @@ def test_bad_split_files(tmp_path, payload, message):
     with pytest.raises(SplitFileError, match=message) as e:
         load_split(path)
     assert str(path) in str(e.value)
+
+
+def test_a_missing_split_file_is_named(tmp_path):
+    from urbannav_jax.official.splits import SplitFileError, load_split
+
+    with pytest.raises(SplitFileError, match=r"nosplit.txt: no such split file$"):
+        load_split(tmp_path / "nosplit.txt")
+    with pytest.raises(SplitFileError, match=r"no such split file \(a folder\)"):
+        load_split(tmp_path)

@@ -171,9 +171,20 @@ def test_cli(tmp_path, capsys):
     bad.write_bytes(os.urandom(1000))
     out = tmp_path / "out"
     args = ["--out", str(out), "--clip-seconds", "2", "--min-clip-seconds", "0"]
-    assert video.main([str(good), str(bad), *args]) == 1
-    captured = capsys.readouterr()
-    assert "g.avi: 2 clips (g_0000 .. g_0001)" in captured.out and "b.mp4" in captured.err
+    # every video is opened before the first is split: a corrupt one among them is one line, no clip
+    with pytest.raises(video.VideoError, match=r"b.mp4: OpenCV could not open the video"):
+        video.main([str(good), str(bad), *args])
+    assert not out.exists()
+    for bad_args, match in ((["--clip-seconds", "0"], "--clip-seconds 0.0 x --fps-out 1: expected a positive whole"),
+                            (["--jpeg-quality", "101"], "--jpeg-quality 101"),
+                            (["--fps-out", "50"], "g.avi: --fps-out 50.0 exceeds the video's 25 FPS")):
+        with pytest.raises(video.VideoError, match=match):
+            video.main([str(good), *args, *bad_args])
+    with pytest.raises(video.VideoError, match="the same file stem"):
+        video.main([str(good), str(good), *args])
+    assert not out.exists()
+    assert video.main([str(good), *args]) == 0
+    assert "g.avi: 2 clips (g_0000 .. g_0001)" in capsys.readouterr().out
     assert sorted(os.listdir(out)) == ["g_0000", "g_0001"]
     assert video.main([str(good), *args, "--skip-existing"]) == 0
     assert "skipped" in capsys.readouterr().out

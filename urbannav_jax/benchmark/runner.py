@@ -279,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.closed_loop_episodes < 0:
         raise BenchmarkError(f"--closed-loop-episodes {args.closed_loop_episodes}: expected an integer >= 0")
+    if args.out.exists() and not args.out.is_dir():
+        raise BenchmarkError(f"--out {args.out}: is a file; expected the benchmark's output folder")
     path = args.config if args.config is not None else (cli.DEFAULT_CONFIG if cli.DEFAULT_CONFIG.is_file() else None)
     parts = tuple(p.strip() for p in args.only.split(",") if p.strip())
     if args.closed_loop_episodes == 0:

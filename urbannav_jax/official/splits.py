@@ -43,6 +43,8 @@ def load_split(path: str | os.PathLike[str]) -> list[str]:
     ids (an id must be a safe folder name, see ``layout.is_valid_traj_id``).
     """
     path = Path(path)
+    if not path.is_file():
+        raise SplitFileError(f"{path}: no such split file" + (" (a folder)" if path.is_dir() else ""))
     data = path.read_bytes()
     if not data:
         raise SplitFileError(f"{path}: empty file, expected a pickled list of ids or one id a line")

@@ -229,6 +229,36 @@ def parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def check_command(args) -> None:
+    """Every option and every video before the first is split: one line, exit 2, nothing written.
+    (A video that fails midway, a frame that does not decode, is counted and the others go on.)"""
+    per_clip = args.clip_seconds * args.fps_out
+    if not (args.clip_seconds > 0 and args.fps_out > 0 and abs(per_clip - round(per_clip)) < 1e-9):
+        raise VideoError(f"--clip-seconds {args.clip_seconds} x --fps-out {args.fps_out}: expected a positive "
+                         "whole number of frames a clip")
+    if not (math.isfinite(args.min_clip_seconds) and args.min_clip_seconds >= 0):
+        raise VideoError(f"--min-clip-seconds {args.min_clip_seconds}: expected a number of seconds >= 0")
+    if not 0 <= args.jpeg_quality <= 100:
+        raise VideoError(f"--jpeg-quality {args.jpeg_quality}: expected 0..100")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise VideoError(f"--out {out}: is a file; expected the output root folder")
+    seen: dict[str, str] = {}
+    for video in args.videos:
+        path = Path(video)
+        if not is_valid_traj_id(path.stem):
+            raise VideoError(f"{path}: video id {path.stem!r} is not a safe folder name (letters, digits, '_', '-', '.')")
+        if path.stem in seen:
+            raise VideoError(f"{path}: its clips would be named like {seen[path.stem]}'s (the same file stem)")
+        seen[path.stem] = str(path)
+        try:
+            info = probe_video(path)
+        except FileNotFoundError as e:
+            raise VideoError(str(e)) from None
+        if args.fps_out > info.fps:
+            raise VideoError(f"{path}: --fps-out {args.fps_out} exceeds the video's {info.fps:g} FPS")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = ArgumentParser(
         prog="urbannav split-video",
@@ -248,6 +278,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     group.add_argument("--skip-existing", action="store_true",
                        help="skip a video whose first clip folder exists (resume a run)")
     args = parser.parse_args(argv)
+    check_command(args)
     failures = 0
     for video in args.videos:
         if args.skip_existing and (Path(args.out) / clip_id(Path(video).stem, 0)).exists():
