@@ -247,7 +247,8 @@ def check_command(args) -> None:
     for video in args.videos:
         path = Path(video)
         if not is_valid_traj_id(path.stem):
-            raise VideoError(f"{path}: video id {path.stem!r} is not a safe folder name (letters, digits, '_', '-', '.')")
+            raise VideoError(f"{path}: video id {path.stem!r} is not a safe folder name "
+                             "(letters, digits, '_', '-', '.')")
         if path.stem in seen:
             raise VideoError(f"{path}: its clips would be named like {seen[path.stem]}'s (the same file stem)")
         seen[path.stem] = str(path)
