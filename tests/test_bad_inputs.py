@@ -756,10 +756,10 @@ def test_unreadable_video(capsys, monkeypatch, tmp_path, content):
 
     path = tmp_path / "walk.mp4"
     path.write_bytes(content)
-    # The video tool exits 1: some videos failed, the others were split.
+    # Every video is opened before the first is split: one line, exit 2, no clip folder.
     expect_error(capsys, monkeypatch, [str(path), "--out", str(tmp_path / "clips")], "walk.mp4",
-                 main=lambda a: _run_command(video.main, a), code=1, roots=[tmp_path])
-    assert not (tmp_path / "clips").exists() or not any((tmp_path / "clips").iterdir())
+                 main=lambda a: _run_command(video.main, a), code=2, roots=[tmp_path])
+    assert not (tmp_path / "clips").exists()
 
 
 @family("videos")
@@ -767,7 +767,8 @@ def test_missing_video(capsys, monkeypatch, tmp_path):
     from urbannav_jax.official import video
 
     expect_error(capsys, monkeypatch, [str(tmp_path / "none.mp4"), "--out", str(tmp_path / "clips")], "none.mp4",
-                 main=lambda a: _run_command(video.main, a), code=1)
+                 main=lambda a: _run_command(video.main, a), code=2)
+    assert not (tmp_path / "clips").exists()
 
 
 # ============================================================================= metrics

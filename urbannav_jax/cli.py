@@ -183,7 +183,7 @@ _TABLE = (
         ("train", train_main, "train the policy and evaluate it (the main job; python train.py is the same)"),
         ("sweep", _delegate("urbannav_jax.training.sweep"), "train a grid of configs, vmapped or one by one"),
         ("tables", tables_main, "the benchmark tables (AOE, MAOE, ADE, MADE) of finished runs"),
-        ("plot", _delegate("urbannav_jax.plot"), "loss, learning-rate and validation curves of runs"),
+        ("plot", _delegate("urbannav_jax.plot"), "runs' curves and a grid of their test predictions (PNG)"),
         ("summary", summary_main, "a config's parameter count by module (no weights allocated)"),
     )),
     ("Deploy", (
