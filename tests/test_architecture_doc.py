@@ -118,6 +118,14 @@ def test_model_modules_read_only_the_config(module):
     assert not extra, f"urbannav_jax/{module} imports {extra} (docs/ARCHITECTURE.md, 'Import rules')"
 
 
+def test_nothing_imports_the_command_line_layer():
+    """cli.py sits on top: it imports the package, the package never imports it (config_args.py
+    is what sweep and benchmark share with it)."""
+    importers = sorted(str(p.relative_to(PACKAGE)) for p in _package_modules()
+                       if p.name != "cli.py" and {"urbannav_jax.cli"} & _imports(p))
+    assert not importers, f"these import urbannav_jax.cli (docs/ARCHITECTURE.md, 'Import rules'): {importers}"
+
+
 def test_torch_is_imported_only_by_the_checkpoint_importer():
     importers = sorted(str(p.relative_to(PACKAGE)) for p in _package_modules() if "torch" in _third_party(_imports(p)))
     assert importers in ([], ["interop/torch_import.py"]), f"torch imported by {importers}"

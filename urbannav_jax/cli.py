@@ -8,14 +8,13 @@ user's input is one ``error: ...`` line and exit code 2 for every command alike,
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 from urbannav_jax import config as config_lib
-from urbannav_jax import errors, host_memory
+from urbannav_jax import config_args, errors, host_memory
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "small.yaml"
+DEFAULT_CONFIG = config_args.DEFAULT_CONFIG
 RUN_CONFIG = "config.yaml"
 
 
@@ -23,30 +22,11 @@ class RunDirError(errors.UserError):
     """A path given as a run directory that is not one."""
 
 
-def _config_parser(prog: str, description: str) -> argparse.ArgumentParser:
-    p = errors.ArgumentParser(prog=prog, description=description, add_help=False,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", type=Path, default=None,
-                   help="YAML config (default: configs/small.yaml)")
-    p.add_argument("-h", "--help", action="store_true", help="list every config key with its default and exit")
-    p.add_argument(errors.DEBUG_FLAG, action="store_true",
-                   help=f"show the traceback of an input error (or set {errors.DEBUG_ENV}=1)")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted overrides, e.g. train.steps=200")
-    return p
-
-
-def _load(args) -> config_lib.Config:
-    path = args.config
-    if path is None and DEFAULT_CONFIG.is_file():
-        path = DEFAULT_CONFIG
-    return config_lib.load_config(path, args.overrides)
-
-
 def train_main(argv: list[str] | None = None) -> None:
-    parser = _config_parser("train.py", "Train the UrbanNav policy, evaluate it and print the benchmark table.")
+    parser = config_args.parser("train.py", "Train the UrbanNav policy, evaluate it and print the benchmark table.")
     # Intermixed: overrides may stand on both sides of --config (train.py a=1 --config f.yaml b=2).
     args = parser.parse_intermixed_args(argv)
-    cfg = _load(args)
+    cfg = config_args.load(args)
     if args.help:
         parser.print_help()
         print(f"\nconfig keys (defaults from {args.config or 'configs/small.yaml'}):")

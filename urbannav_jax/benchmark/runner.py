@@ -247,9 +247,9 @@ def run(plan: Plan, jobs: list[Job], parts: tuple[str, ...], episodes: int, *, r
 
 
 def _parser() -> argparse.ArgumentParser:
-    from urbannav_jax import cli
+    from urbannav_jax import config_args
 
-    p = cli._config_parser("urbannav benchmark", __doc__.split("\n\n")[0])
+    p = config_args.parser("urbannav benchmark", __doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("runs/benchmark"), help="output directory (default runs/benchmark)")
     p.add_argument("--steps", type=int, default=1000,
                    help="training steps per job (default 1000: the whole plan in about an hour on 2 CPU cores)")
@@ -267,21 +267,21 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from urbannav_jax import cli
     from urbannav_jax import config as config_lib
+    from urbannav_jax import config_args
 
     parser = _parser()
     args = parser.parse_intermixed_args(argv)
     if args.help:
         parser.print_help()
         print(f"\nconfig keys (set per job, refused as overrides: {', '.join(plan_lib.RESERVED)}):")
-        print(config_lib.help_text(cli._load(argparse.Namespace(config=args.config, overrides=[]))))
+        print(config_lib.help_text(config_args.load(args, overrides=False)))
         return 0
     if args.closed_loop_episodes < 0:
         raise BenchmarkError(f"--closed-loop-episodes {args.closed_loop_episodes}: expected an integer >= 0")
     if args.out.exists() and not args.out.is_dir():
         raise BenchmarkError(f"--out {args.out}: is a file; expected the benchmark's output folder")
-    path = args.config if args.config is not None else (cli.DEFAULT_CONFIG if cli.DEFAULT_CONFIG.is_file() else None)
+    path = config_args.config_path(args)
     parts = tuple(p.strip() for p in args.only.split(",") if p.strip())
     if args.closed_loop_episodes == 0:
         parts = tuple(p for p in parts if p != "closed_loop")

@@ -37,7 +37,6 @@ train on, since nothing couples the members.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import itertools
@@ -55,7 +54,7 @@ import numpy as np
 from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from urbannav_jax import atomic, cli, tables
+from urbannav_jax import atomic, config_args, tables
 from urbannav_jax import config as config_lib
 from urbannav_jax.data import pipeline
 from urbannav_jax.errors import UserError
@@ -490,13 +489,13 @@ def run_sweep(config_path: Path | None, tokens: typing.Sequence[str], *, progres
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = cli._config_parser("urbannav sweep", __doc__.split("\n\n")[0])
+    parser = config_args.parser("urbannav sweep", __doc__.split("\n\n")[0])
     args = parser.parse_intermixed_args(argv)
     if args.help:
         parser.print_help()
         print(f"\ngrid: key=v1,v2,... for a key among {', '.join(SWEEPABLE)}; every combination trains in one "
               "program.\nconfig keys:")
-        print(config_lib.help_text(cli._load(argparse.Namespace(config=args.config, overrides=[]))))
+        print(config_lib.help_text(config_args.load(args, overrides=False)))
         return None
-    path = args.config if args.config is not None else (cli.DEFAULT_CONFIG if cli.DEFAULT_CONFIG.is_file() else None)
+    path = config_args.config_path(args)
     run_sweep(path, args.overrides)
