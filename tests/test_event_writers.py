@@ -48,3 +48,16 @@ def test_training_writes_every_logged_record_as_tensorboard_scalars(tmp_path):
                 assert scalars[f"{r['split']}/{key}"][r["step"]] == pytest.approx(value, rel=1e-6), (r["split"], key)
     assert sorted(scalars["train/loss"]) == [2, 4, 6]
     assert sorted(scalars["val/AOE"]) == [3, 6]
+
+
+def test_two_writers_opened_in_the_same_second_keep_both_files(tmp_path):
+    # tensorboardX names a file by the second it opened in: a sweep member's training writer and
+    # its scoring writer used to share one file, the second truncating the first
+    first = event_writers.TensorBoardWriter(tmp_path)
+    first.write({"step": 2, "split": "train", "loss": 0.5})
+    first.close()
+    second = event_writers.TensorBoardWriter(tmp_path)
+    second.write({"step": 2, "split": "val", "AOE": 9.0})
+    second.close()
+    scalars = read_scalars(tmp_path)
+    assert scalars["train/loss"] == {2: 0.5} and scalars["val/AOE"] == {2: 9.0}

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import os
+import uuid
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -68,7 +70,11 @@ class TensorBoardWriter:
 
         # purge_step: a resumed run hides the events its killed predecessor wrote past the
         # restored checkpoint, as the metrics log is cut back (run_files.RunDir.rewind_log).
-        self._writer = SummaryWriter(logdir=str(directory), purge_step=purge_step, flush_secs=30)
+        # tensorboardX names a file events.out.tfevents.<second>.<host>: two writers opened in the
+        # same second (a sweep member's training, then its scoring) would write one file, the second
+        # truncating the first. A unique suffix keeps each writer's events.
+        self._writer = SummaryWriter(logdir=str(directory), purge_step=purge_step, flush_secs=30,
+                                     filename_suffix=f".{os.getpid()}.{uuid.uuid4().hex[:8]}")
 
     def write(self, record: dict[str, Any]) -> None:
         step = record.get("step")
