@@ -20,9 +20,10 @@ import jax
 import numpy as np
 
 from urbannav_jax import config as config_lib
+from urbannav_jax import distributed
 from urbannav_jax.data.batch import Batch
 from urbannav_jax.models import baselines, policy
-from urbannav_jax.training import distributed, loop, optim
+from urbannav_jax.training import loop, optim
 
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.yaml"
 

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from urbannav_jax.config import SamplerConfig, SynthConfig
-from urbannav_jax.data.frames import SynthFrames
 from urbannav_jax.data.pipeline import train_dataset
 from urbannav_jax.data.store import FeatureStore
 from urbannav_jax.synth import ensure_benchmark
+from urbannav_jax.synth.frames import SynthFrames
 
 
 def bench_drawing(store: FeatureStore, size: int, n: int, repeats: int) -> None:

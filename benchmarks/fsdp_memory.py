@@ -18,8 +18,9 @@ import jax
 import numpy as np
 
 from urbannav_jax import config as config_lib
+from urbannav_jax import distributed
 from urbannav_jax.data.batch import Batch
-from urbannav_jax.training import distributed, loop, optim
+from urbannav_jax.training import loop, optim
 
 ROOT = Path(__file__).resolve().parent.parent
 D_V, D_T = 1024, 512  # DINOv2-L/14 and CLIP ViT-B/32 features (configs/official.yaml)

@@ -32,11 +32,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train_step as step_bench  # noqa: E402
 
-from urbannav_jax import atomic  # noqa: E402
+from urbannav_jax import (
+    atomic,  # noqa: E402
+    distributed,  # noqa: E402
+)
 from urbannav_jax.config import SamplerConfig  # noqa: E402
 from urbannav_jax.data import pipeline, sampling  # noqa: E402
 from urbannav_jax.data.store import FeatureStore, StoreWriter, Target  # noqa: E402
-from urbannav_jax.training import distributed  # noqa: E402
 
 
 def make_random_store(path: Path, n_traj: int, frames: int, d_v: int, d_t: int, seed: int = 0) -> None:

@@ -48,11 +48,15 @@ import optax
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from urbannav_jax import atomic, host_memory  # noqa: E402
+from urbannav_jax import (  # noqa: E402
+    atomic,
+    distributed,  # noqa: E402
+    host_memory,
+)
 from urbannav_jax import config as config_lib  # noqa: E402
 from urbannav_jax.data.batch import Batch  # noqa: E402
 from urbannav_jax.models import policy  # noqa: E402
-from urbannav_jax.training import distributed, loop, losses, optim  # noqa: E402
+from urbannav_jax.training import loop, losses, optim  # noqa: E402
 
 CONTEXT = PRED = 8
 IMAGE_SIZE = 224

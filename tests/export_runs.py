@@ -17,7 +17,7 @@ import pytest
 from urbannav_jax import config as config_lib
 from urbannav_jax.data.batch import Batch
 from urbannav_jax.models import policy
-from urbannav_jax.training.run_files import RunDir
+from urbannav_jax.run_files import RunDir
 
 # ONNX export needs jax2onnx (the export extra, in dev): without it the ONNX cases skip and the JAX
 # cases still run.

@@ -131,6 +131,126 @@ def test_torch_is_imported_only_by_the_checkpoint_importer():
     assert importers in ([], ["interop/torch_import.py"]), f"torch imported by {importers}"
 
 
+# ----------------------------------------------------------------------------- layers
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(REPO).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _project_imports(path: Path, modules: set[str]) -> set[str]:
+    """The package's modules a file imports, anywhere in it (functions and ``TYPE_CHECKING`` too);
+    ``from pkg import sub`` is an import of ``pkg.sub``, not of ``pkg/__init__.py``."""
+    name = _module_name(path)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join(up + ([node.module] if node.module else []))
+            subs = {f"{base}.{a.name}" for a in node.names} & modules
+            out |= subs if len(subs) == len(node.names) else subs | {base}
+    return {m for m in out if m in modules and m != name}
+
+
+def _import_graph() -> dict[str, set[str]]:
+    paths = {_module_name(p): p for p in _package_modules()}
+    return {m: _project_imports(p, set(paths)) for m, p in paths.items()}
+
+
+def _room(module: str) -> str:
+    """``urbannav_jax.data.store`` -> ``data/``; ``urbannav_jax.config`` -> ``config.py``."""
+    parts = module.split(".")
+    if len(parts) == 1:
+        return "urbannav_jax/"
+    return f"{parts[1]}/" if (PACKAGE / parts[1]).is_dir() else f"{parts[1]}.py"
+
+
+def _layers() -> dict[str, int]:
+    """{room: layer} from docs/ARCHITECTURE.md's 'Layers' table."""
+    section = _section(ARCHITECTURE.read_text(encoding="utf-8"), "Layers")
+    rows = re.findall(r"^\| (\d+) [^|]*\|([^|]*)\|\s*$", section, re.M)
+    assert rows, "docs/ARCHITECTURE.md: the 'Layers' section has no table rows"
+    return {room: int(n) for n, cells in rows for room in re.findall(r"`([^`]+)`", cells)}
+
+
+def test_every_room_has_one_layer():
+    layers = _layers()
+    rooms = {_room(m) for m in _import_graph()}
+    assert rooms == set(layers), (f"docs/ARCHITECTURE.md 'Layers': rooms without a layer "
+                                  f"{sorted(rooms - set(layers))}, named but absent {sorted(set(layers) - rooms)}")
+
+
+def _back_arrows(graph: dict[str, set[str]], layers: dict[str, int]) -> list[str]:
+    """Imports of a room on the importer's own layer or above (its own room excepted)."""
+    out = []
+    for m, targets in sorted(graph.items()):
+        for t in sorted(targets):
+            a, b = _room(m), _room(t)
+            if a != b and layers.get(b, 0) >= layers.get(a, 0):
+                out.append(f"{m} -> {t} ({a} is on layer {layers.get(a)}, {b} on {layers.get(b)})")
+    return out
+
+
+def _circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan, iterative)."""
+    index, low, stack, on_stack, out = {}, {}, [], set(), []
+    for root in sorted(graph):
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root), on_stack.add(root)
+        while work:
+            v, children = work[-1]
+            w = next(children, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w), on_stack.add(w)
+                    work.append((w, iter(sorted(graph.get(w, ())))))
+                elif w in on_stack:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on_stack.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1:
+                    out.append(sorted(comp))
+    return out
+
+
+def test_no_import_runs_back_up_the_layers():
+    arrows = _back_arrows(_import_graph(), _layers())
+    assert not arrows, "imports back up the layers (docs/ARCHITECTURE.md, 'Layers'):\n" + "\n".join(arrows)
+
+
+def test_no_import_circle_between_modules():
+    circles = _circles(_import_graph())
+    assert not circles, f"import circles: {circles}"
+
+
+def test_the_checks_catch_a_back_arrow_and_a_circle():
+    graph = {"urbannav_jax.data.store": {"urbannav_jax.training.loop"}, "urbannav_jax.training.loop": set(),
+             "urbannav_jax.models.a": {"urbannav_jax.models.b"}, "urbannav_jax.models.b": {"urbannav_jax.models.a"}}
+    assert _back_arrows(graph, {"data/": 3, "training/": 6, "models/": 4}) == [
+        "urbannav_jax.data.store -> urbannav_jax.training.loop (data/ is on layer 3, training/ on 6)"]
+    assert _circles(graph) == [["urbannav_jax.models.a", "urbannav_jax.models.b"]]
+
+
 # ----------------------------------------------------------------------------- citations
 
 

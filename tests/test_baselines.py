@@ -12,8 +12,9 @@ import pytest
 from test_train_golden import golden_batch
 
 from urbannav_jax import config as config_lib
+from urbannav_jax import distributed
 from urbannav_jax.models import baselines, diffusion, nomad, policy, vint
-from urbannav_jax.training import distributed, loop, optim
+from urbannav_jax.training import loop, optim
 
 TINY = ["model.baseline_dim=16", "model.baseline_layers=1", "model.baseline_heads=2", "model.unet_dims=8,8",
         "model.unet_step_embed=8", "model.lelan_channels=16", "model.lelan_blocks=2", "optim.lr=1e-3",

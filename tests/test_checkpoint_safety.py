@@ -13,8 +13,9 @@ import pytest
 from random_store import TINY_TRAIN, make_dataset
 
 from urbannav_jax import config as config_lib
+from urbannav_jax import run_files
 from urbannav_jax.evaluation import rescore
-from urbannav_jax.training import checkpointing, experiment, loop, run_files
+from urbannav_jax.training import checkpointing, experiment, loop
 from urbannav_jax.training.checkpointing import (
     CheckpointMismatchError,
     NoRestorableCheckpointError,

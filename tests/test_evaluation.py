@@ -6,11 +6,12 @@ import pytest
 from random_store import make_dataset
 
 from urbannav_jax import config as config_lib
+from urbannav_jax import distributed
 from urbannav_jax.data import pipeline
 from urbannav_jax.data.store import FeatureStore
 from urbannav_jax.evaluation import baselines, predictions, rescore, scoring
 from urbannav_jax.models import policy
-from urbannav_jax.training import distributed, loop
+from urbannav_jax.training import loop
 
 TINY = ["model.attn_dim=16", "model.num_layers=1", "model.num_heads=2", "model.decoder_dims=16,8",
         "eval.batch_size=32", "eval.official_batch_size=16"]

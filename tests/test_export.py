@@ -26,8 +26,8 @@ from urbannav_jax.export import ExportError, bundle_writer, export_bundle, main 
 from urbannav_jax.export.features import describe_features  # noqa: E402
 from urbannav_jax.export.inference import infer_dims, input_specs, output_specs  # noqa: E402
 from urbannav_jax.models import policy  # noqa: E402
+from urbannav_jax.run_files import RunDir  # noqa: E402
 from urbannav_jax.runtime import bundle  # noqa: E402
-from urbannav_jax.training.run_files import RunDir  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -116,7 +116,7 @@ def test_serialized_function_serves_new_params(exported, tmp_path):
     from jax import export
     from safetensors.numpy import load_file
 
-    from urbannav_jax.training.run_files import flatten_variables
+    from urbannav_jax.run_files import flatten_variables
 
     run, result = exported
     other = make_run_dir(tmp_path / "other", fusion="film", pose_token=True, seed=7)

@@ -16,7 +16,6 @@ from urbannav_jax.data.frames import (
     FrameSource,
     LayoutFrames,
     StoreFrames,
-    SynthFrames,
     crop_and_resize,
     decode_frame,
     frame_source,
@@ -24,6 +23,7 @@ from urbannav_jax.data.frames import (
 from urbannav_jax.data.store import FeatureStore, StoreError, StoreWriter, Target
 from urbannav_jax.synth import build_benchmark, split_trajectory
 from urbannav_jax.synth.city import COLORS
+from urbannav_jax.synth.frames import SynthFrames
 from urbannav_jax.synth.picture import COLOR_RGB, draw_frame, to_picture
 
 D_V, D_T, F, S = 4, 2, 30, 16

@@ -15,7 +15,7 @@ import pytest
 from jax.sharding import PartitionSpec as P
 from random_store import make_dataset
 
-from urbannav_jax.training import distributed
+from urbannav_jax import distributed
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -46,7 +46,8 @@ import json, sys
 import jax
 from urbannav_jax import config as c
 from urbannav_jax.data import pipeline
-from urbannav_jax.training import checkpointing, distributed, loop, optim
+from urbannav_jax import distributed
+from urbannav_jax.training import checkpointing, loop, optim
 out = {}
 for fsdp in (1, 4):
     args = sys.argv[2:] + [f"train.run_dir={sys.argv[1]}", f"train.name=f{fsdp}", f"train.fsdp={fsdp}"]

@@ -16,11 +16,11 @@ import pytest
 from urbannav_jax import config as config_lib
 from urbannav_jax import metrics
 from urbannav_jax.config import SynthConfig
-from urbannav_jax.data.frames import SynthFrames
 from urbannav_jax.data.pipeline import build_eval_set, eval_batches, example_batch, train_dataset
 from urbannav_jax.data.store import FeatureStore
 from urbannav_jax.models import policy
 from urbannav_jax.synth import build_benchmark
+from urbannav_jax.synth.frames import SynthFrames
 from urbannav_jax.training import losses
 
 FRAME_SIZE, IMAGE_SIZE, STEPS, BATCH = 64, 64, 800, 32  # drawn at 224, area-averaged to 64

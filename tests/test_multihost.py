@@ -18,9 +18,9 @@ import pytest
 from random_store import make_dataset, make_random_store
 
 from urbannav_jax import config as config_lib
+from urbannav_jax import distributed, run_files
 from urbannav_jax.config import DistConfig, SamplerConfig
 from urbannav_jax.data import pipeline
-from urbannav_jax.training import distributed, run_files
 
 REPO = Path(__file__).resolve().parent.parent
 TINY = ["model.attn_dim=16", "model.num_layers=1", "model.num_heads=2", "model.decoder_dims=16,8",

@@ -22,9 +22,10 @@ from random_store import TINY_TRAIN, make_dataset
 from safetensors.numpy import load_file
 
 from urbannav_jax import config as config_lib
+from urbannav_jax import run_files
 from urbannav_jax.data import pipeline
 from urbannav_jax.data.store import FeatureStore
-from urbannav_jax.training import checkpointing, loop, optim, preemption, run_files
+from urbannav_jax.training import checkpointing, loop, optim, preemption
 from urbannav_jax.training.checkpointing import CheckpointMismatchError, InitFromError
 
 REPO = Path(__file__).resolve().parent.parent

@@ -356,8 +356,8 @@ class _PixelPolicy(_ConstantArrival):
 
 
 def test_drive_on_is_calibrated_on_the_training_walks(tiny_run, enc):
+    from urbannav_jax.run_files import RunDir
     from urbannav_jax.sim.arrival import calibrate
-    from urbannav_jax.training.run_files import RunDir
 
     cfg = RunDir(tiny_run).config
     sim, look_back = SimConfig(), 12  # the tiny walks last 30 s
@@ -465,8 +465,8 @@ def test_recorded_states_carry_what_the_policy_saw_and_the_walkers_way(tiny_run,
     from random_store import make_random_store
 
     from urbannav_jax.data.pipeline import RecordedSamples
+    from urbannav_jax.run_files import RunDir
     from urbannav_jax.sim import dagger
-    from urbannav_jax.training.run_files import RunDir
 
     out, near_turns = tmp_path / "states.npz", tmp_path / "turns.npz"
     assert dagger.main([str(tiny_run), "--episodes", "2", "--out", str(out), "--all-states"]) == 0

@@ -16,9 +16,10 @@ from random_store import make_dataset
 from test_train_golden import golden_batch
 
 from urbannav_jax import config as config_lib
+from urbannav_jax import run_files
 from urbannav_jax.evaluation import rescore
 from urbannav_jax.models import policy
-from urbannav_jax.training import event_writers, loop, losses, optim, run_files, sweep
+from urbannav_jax.training import event_writers, loop, losses, optim, sweep
 
 TINY = ["model.attn_dim=16", "model.num_layers=1", "model.num_heads=2", "model.decoder_dims=16,8",
         "model.dropout=0.1", "train.batch_size=8", "train.log_every=2", "eval.batch_size=32", "train.progress=false",

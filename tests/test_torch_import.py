@@ -24,7 +24,7 @@ pytestmark = pytest.mark.skipif(torch is None, reason="could not import 'torch':
 from urbannav_jax import config as config_lib  # noqa: E402
 from urbannav_jax.interop import torch_import  # noqa: E402
 from urbannav_jax.models import policy, summary  # noqa: E402
-from urbannav_jax.training.run_files import RunDir  # noqa: E402
+from urbannav_jax.run_files import RunDir  # noqa: E402
 
 A, D_T, LAYERS, HEADS, FF, C, P, DEC = 32, 24, 2, 2, 2, 8, 8, (64, 32)
 IMAGE, BLOCKS, CHANNELS, WIDTHS = 48, 2, 16, (16, 32)  # 48 px -> 6x6 blocks -> 2x2 x 32 = 128 features

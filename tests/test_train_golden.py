@@ -195,7 +195,7 @@ def test_profile_window_writes_a_trace_with_the_named_scopes(data_root, tmp_path
 def test_the_text_blind_control_runs_the_policys_program_on_zeroed_text():
     """The loop zeroes a text-blind run's instruction on the host and compiles the policy's step
     (text_blind=False): the same executable serves both runs, with the in-program control's numbers."""
-    from urbannav_jax.training import distributed
+    from urbannav_jax import distributed
 
     cfg = config_lib.load_config(None, TINY)
     blind_cfg = config_lib.load_config(None, TINY + ["train.text_blind=true"])

@@ -9,7 +9,8 @@ import pytest
 from random_store import make_dataset
 
 from urbannav_jax import config as config_lib
-from urbannav_jax.training import loop, run_files
+from urbannav_jax import run_files
+from urbannav_jax.training import loop
 
 TINY = ["model.attn_dim=16", "model.num_layers=1", "model.num_heads=2", "model.decoder_dims=16,8",
         "train.batch_size=8", "train.log_every=2", "eval.batch_size=32", "train.progress=false",
@@ -98,8 +99,8 @@ def test_text_blind_ignores_the_instruction(data_root, tmp_path):
     store = FeatureStore.open(data_root / "test_unseen")
     batch = pipeline.example_batch(store, cfg.sampler, 4)
     other = batch._replace(text=np.random.default_rng(0).normal(size=batch.text.shape).astype(batch.text.dtype))
+    from urbannav_jax import distributed
     from urbannav_jax.evaluation.predictions import policy_predictor
-    from urbannav_jax.training import distributed
     predictor = policy_predictor(variables, cfg, distributed.make_mesh())
     waypoints = lambda p, b: jax.device_get(p(b).waypoints)  # noqa: E731
     np.testing.assert_array_equal(waypoints(predictor, batch), waypoints(predictor, other))

@@ -258,7 +258,7 @@ class TrainConfig:
     log_to: Literal["auto", "jsonl", "tensorboard", "wandb"] = field(default="auto", metadata=_RESUMABLE)
     # devices of the mesh's "fsdp" axis: params and Adam moments are sharded over them, the batch over
     # all devices; the "data" axis gets the rest (device count / fsdp). 1 = plain data parallel. The
-    # checkpoint restores onto any layout, so a resumed run may change it (urbannav_jax/training/distributed.py)
+    # checkpoint restores onto any layout, so a resumed run may change it (urbannav_jax/distributed.py)
     fsdp: int = field(default=1, metadata=_RESUMABLE)
     # "START:STOP": a jax.profiler trace of steps START+1..STOP (0-based START, as train.stop_after
     # counts) into <run>/profile/, for xprof or TensorBoard's profile plugin (training/profiling.py);

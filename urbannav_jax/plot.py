@@ -113,7 +113,7 @@ def plot_curves(run_dirs: Sequence[Path], out_png: Path) -> Path:
 def predictable(run_dir: Path) -> bool:
     """Whether the run has final params to predict with; a finished run whose evaluation stores are
     not where its config says is an error (checked before anything is drawn)."""
-    from urbannav_jax.training.run_files import RunDir
+    from urbannav_jax.run_files import RunDir
 
     run = RunDir(run_dir)
     if not run.finished:
@@ -132,11 +132,11 @@ def test_windows(run_dir: Path, per_split: int = WINDOWS_PER_SPLIT, seed: int = 
     evaluation split's fixed evaluation set (a ``seed``-ed draw), in the walker's frame, step units."""
     import numpy as np
 
+    from urbannav_jax import distributed
     from urbannav_jax.data import pipeline
     from urbannav_jax.evaluation import scoring
     from urbannav_jax.evaluation.predictions import policy_predictor
-    from urbannav_jax.training import distributed
-    from urbannav_jax.training.run_files import RunDir
+    from urbannav_jax.run_files import RunDir
 
     run = RunDir(run_dir)
     cfg = run.config

@@ -16,24 +16,13 @@ from urbannav_jax import atomic, tables
 from urbannav_jax.benchmark import intervals
 from urbannav_jax.benchmark import plan as plan_lib
 from urbannav_jax.benchmark.plan import Job, Plan
+from urbannav_jax.benchmark.seeds import seed_metrics
 from urbannav_jax.tables import Estimate
 
 BENCHMARK_MD = "benchmark.md"
 TABLES_DIR = "tables"
 SECTIONS_FILE = "report_sections.json"  # the Markdown of every part reported so far, for benchmark.md
 ORDER_SPLIT = "test_unseen"
-
-
-def seed_metrics(jobs: list[Job], results: dict[str, dict], mode: str) -> dict[str, dict[int, dict]]:
-    """{variant: {seed: {split: metrics in ``mode``}}} of the jobs that have results."""
-    from urbannav_jax.evaluation import rescore
-
-    out: dict[str, dict[int, dict]] = {}
-    for j in jobs:
-        if j.job_id in results and "splits" in results[j.job_id]:
-            rows = rescore.table_rows({j.job_id: results[j.job_id]["splits"]}, mode)[j.job_id]
-            out.setdefault(j.variant, {})[j.seed] = rows
-    return out
 
 
 def aggregate(by_seed: dict[int, dict]) -> dict[str, dict[str, Estimate]]:

@@ -16,6 +16,7 @@ from pathlib import Path
 from urbannav_jax import atomic
 from urbannav_jax.benchmark import intervals
 from urbannav_jax.benchmark.plan import Job, Plan
+from urbannav_jax.benchmark.seeds import seed_metrics
 
 METRICS = ("AOE", "ADE")
 SPLITS = ("test_seen", "test_unseen")
@@ -24,8 +25,6 @@ CSV_FILE, FIGURE_FILE = "scaling.csv", "scaling.png"
 
 def records(plan: Plan, jobs: list[Job], results: dict[str, dict], mode: str) -> list[dict]:
     """[{fraction, trajectories, split, metric, mean, ci_low, ci_high, values: {seed: v}}], by fraction."""
-    from urbannav_jax.benchmark.report import seed_metrics
-
     scaling_jobs = [j for j in jobs if "scaling" in j.parts]
     per_variant = seed_metrics(scaling_jobs, results, mode)
     out = []

@@ -6,8 +6,9 @@ pipeline asks a frame source for one image per sample (in the Grain worker). Thr
 - ``StoreFrames``: the store's optional ``frames`` array (``extract --frames S`` writes it);
 - ``LayoutFrames``: the official layout, ``<frames_dir>/<traj_id>/<frame:04d>.jpg``, decoded with
   OpenCV, RGB, the authors' centre crop (350x630 of a 360x640 frame), resized to S x S;
-- ``SynthFrames``: the embedded benchmark, drawn on demand from the scene its store was built
-  from (``urbannav_jax.synth.picture``); 75k stored frames would take 11 GB, a drawing ~1 ms.
+- a generated store's own drawing (``generated_frames``): the embedded benchmark registers
+  ``synth.frames.SynthFrames``, drawn on demand from the scene its store was built from; 75k
+  stored frames would take 11 GB, a drawing ~1 ms.
 
 A missing frame falls back to the previous one exactly as ``FeatureStore.frame_features`` does,
 so the picture and ``obs[:, -1]`` always show the same frame. Normalisation (/255, ImageNet
@@ -17,7 +18,8 @@ reopens them lazily, as ``FeatureStore`` does, so each Grain worker builds its o
 
 from __future__ import annotations
 
-import dataclasses
+import importlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -28,7 +30,6 @@ from urbannav_jax.errors import UserError
 
 AUTHORS_FRAME = (360, 640)  # (height, width) of the official frames
 AUTHORS_CROP = (350, 630)  # the authors' centre crop of it
-SYNTH_DRAW_SIZE = 224  # smaller synth frames are drawn at this size and area-averaged down
 
 
 class FramesError(UserError, ValueError):
@@ -126,94 +127,47 @@ class LayoutFrames:
         return f"LayoutFrames({str(self.root)!r}, size={self.frame_size})"
 
 
-# ----------------------------------------------------------------------------- the embedded benchmark
+# ----------------------------------------------------------------------------- generated stores
 
 
-class SynthFrames:
-    """Pictures of the embedded benchmark, drawn from the scene recorded in the store's source.
+# A store a generator wrote (``manifest["source"]["generator"]``) can have its frames drawn by
+# that generator: the embedded benchmark (``synth/frames.py``) registers here. The data layer
+# names no generator; it asks the one the store names, importing it when it ships inside this
+# package (importing it registers it), so a pickled pipeline works in a fresh Grain worker too.
+_GENERATORS: dict[str, Callable[[FeatureStore, int], FrameSource]] = {}
 
-    A frame smaller than ``SYNTH_DRAW_SIZE`` is drawn at that size and area-averaged down, as
-    ``LayoutFrames`` shrinks a camera frame: thin far details blend into the pixels instead of
-    vanishing between them.
 
-    The split's cities and each trajectory's true walk are regenerated from the store's
-    ``source.synth_config`` (cached per process: ~30 ms a city, ~10 ms a walk); the regenerated
-    pose rows must equal the stored ones bit for bit, so a picture never shows another walk.
-    """
+def register_generator(name: str, draw: Callable[[FeatureStore, int], FrameSource]) -> None:
+    """``draw(store, frame_size)`` -> the frame source of a store whose ``source.generator`` is ``name``."""
+    _GENERATORS[name] = draw
 
-    def __init__(self, store: FeatureStore, frame_size: int = 224):
-        from urbannav_jax.config import SynthConfig
-        from urbannav_jax.synth import build
 
-        source = store.manifest.get("source") or {}
-        if source.get("generator") != build.GENERATOR:
-            raise FramesError(f"{store.path}: data.frames=synth needs a store of the embedded benchmark "
-                              f"(source.generator {build.GENERATOR!r}), this one has "
-                              f"{source.get('generator')!r}; set data.frames_dir to its frame folders")
-        if source.get("generator_version") != build.GENERATOR_VERSION:
-            raise FramesError(f"{store.path}: built by generator version {source.get('generator_version')!r}, "
-                              f"this code draws version {build.GENERATOR_VERSION}; rebuild the benchmark")
-        raw = source.get("synth_config")
-        names = [f.name for f in dataclasses.fields(SynthConfig)]
-        if not isinstance(raw, dict) or set(raw) != set(names):
-            raise FramesError(f"{store.path}: source.synth_config must hold the SynthConfig fields {names}")
-        self.synth_cfg = SynthConfig(**raw)
-        self.split = str(source.get("split"))
-        self.store, self.frame_size = store, int(frame_size)
-        self._cities: dict[int, Any] = {}
-        self._cameras: dict[int, tuple[np.ndarray, np.ndarray, float, Any]] = {}
+def store_generator(store: FeatureStore) -> str | None:
+    name = (store.manifest.get("source") or {}).get("generator")
+    return name if isinstance(name, str) else None
 
-    def __getstate__(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items() if k not in ("_cities", "_cameras")}
 
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state, _cities={}, _cameras={})
+def _drawer(name: str | None) -> Callable[[FeatureStore, int], FrameSource] | None:
+    if name is not None and name not in _GENERATORS and name.split(".")[0] == __name__.split(".")[0]:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            return None
+    return _GENERATORS.get(name) if name is not None else None
 
-    def camera(self, traj_index: int) -> tuple[np.ndarray, np.ndarray, float, Any]:
-        """(F, 2) map positions, (F,) yaws of the 1 Hz frames, the clock at frame 0, and the city."""
-        cam = self._cameras.get(traj_index)
-        if cam is None:
-            from urbannav_jax.synth import build
 
-            traj_id = self.store.traj_id(traj_index)
-            try:
-                c, w = build.parse_traj_id(self.split, self.synth_cfg, traj_id)
-            except ValueError as e:
-                raise FramesError(f"{self.store.path}: {e}") from None
-            city = self._cities.get(c)
-            if city is None:
-                city = self._cities[c] = build.split_city(self.split, self.synth_cfg, c)
-            walk, poses = build.split_walk(self.split, self.synth_cfg, c, w, city)
-            if not np.array_equal(poses, self.store.trajectory_poses(traj_index)):
-                raise FramesError(f"{self.store.path}: trajectory {traj_id!r}: the stored poses differ from the "
-                                  "walk regenerated from source.synth_config; its frames cannot be drawn")
-            xz, yaw = walk.frames()
-            cam = self._cameras[traj_index] = (xz, yaw, walk.clock, city)
-        return cam
-
-    def __call__(self, traj_index: int, frame_index: int) -> np.ndarray:
-        from urbannav_jax.synth.picture import draw_frame
-
-        t = int(self.store.available_frames(traj_index, [frame_index])[0])
-        xz, yaw, clock, city = self.camera(traj_index)
-        if self.frame_size >= SYNTH_DRAW_SIZE:
-            return draw_frame(city, xz[t], yaw[t], clock + t, self.frame_size)
-        import cv2
-
-        big = draw_frame(city, xz[t], yaw[t], clock + t, SYNTH_DRAW_SIZE)
-        return cv2.resize(big, (self.frame_size, self.frame_size), interpolation=cv2.INTER_AREA)
-
-    def __repr__(self) -> str:
-        return f"SynthFrames({str(self.store.path)!r}, split={self.split!r}, size={self.frame_size})"
+def generated_frames(store: FeatureStore, frame_size: int = 224) -> FrameSource:
+    """The pictures the store's generator draws; a one-line error for a store no generator drew."""
+    name = store_generator(store)
+    draw = _drawer(name)
+    if draw is None:
+        raise FramesError(f"{store.path}: data.frames=synth needs a store of the embedded benchmark (whose "
+                          f"generator draws its frames); this one has source.generator {name!r}; set "
+                          "data.frames_dir to its frame folders")
+    return draw(store, frame_size)
 
 
 # ----------------------------------------------------------------------------- choosing one
-
-
-def _is_synth(store: FeatureStore) -> bool:
-    from urbannav_jax.synth.build import GENERATOR
-
-    return (store.manifest.get("source") or {}).get("generator") == GENERATOR
 
 
 def frame_source(data_cfg: Any, store: FeatureStore) -> FrameSource:
@@ -226,7 +180,7 @@ def frame_source(data_cfg: Any, store: FeatureStore) -> FrameSource:
     cfg = getattr(data_cfg, "data", data_cfg)
     kind, size, frames_dir = cfg.frames, int(cfg.frame_size), cfg.frames_dir
     if kind == "auto":
-        kind = "store" if store.has_frames else "synth" if _is_synth(store) else "layout" if frames_dir else None
+        kind = "store" if store.has_frames else "synth" if _drawer(store_generator(store)) is not None else "layout" if frames_dir else None
         if kind is None:
             raise FramesError(f"{store.path}: the film_image policy needs pixels, but this store holds no "
                               "frames; set data.frames_dir to the folder holding <traj_id>/<frame:04d>.jpg "
@@ -234,7 +188,7 @@ def frame_source(data_cfg: Any, store: FeatureStore) -> FrameSource:
     if kind == "store":
         return StoreFrames(store, size)
     if kind == "synth":
-        return SynthFrames(store, size)
+        return generated_frames(store, size)
     if kind == "layout":
         if not frames_dir:
             raise FramesError("data.frames=layout needs data.frames_dir (the folder holding "

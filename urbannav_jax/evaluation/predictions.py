@@ -20,10 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from urbannav_jax import distributed
 from urbannav_jax.config import Config, ModelConfig
 from urbannav_jax.data.batch import Batch
 from urbannav_jax.models import policy
-from urbannav_jax.training import distributed
 
 
 class ModelInputs(NamedTuple):

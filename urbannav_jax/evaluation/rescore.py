@@ -12,12 +12,11 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from urbannav_jax import tables
+from urbannav_jax import distributed, run_files, tables
 from urbannav_jax.config import Config
 from urbannav_jax.errors import UserError
 from urbannav_jax.evaluation import baselines as baselines_lib
 from urbannav_jax.evaluation.scoring import evaluate_variables, open_eval_stores, table_metrics
-from urbannav_jax.training import distributed, run_files
 
 MODE_TEXT = {
     "exact": "exact metrics (per-sample means)",

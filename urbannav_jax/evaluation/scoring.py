@@ -18,13 +18,13 @@ from typing import Any
 
 import jax
 
+from urbannav_jax import distributed
 from urbannav_jax import metrics as metrics_lib
 from urbannav_jax.config import Config
 from urbannav_jax.data import pipeline
 from urbannav_jax.data.store import FeatureStore
 from urbannav_jax.errors import UserError
 from urbannav_jax.evaluation.predictions import Predictions, Predictor, collect_predictions, policy_predictor
-from urbannav_jax.training import distributed
 
 EvalStores = dict[str, tuple[FeatureStore, Path]]  # split -> (opened store, its directory)
 TABLE_KEYS = ("AOE", "MAOE", "ADE", "MADE", "arrival_acc", "WF")

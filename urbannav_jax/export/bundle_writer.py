@@ -31,7 +31,7 @@ import numpy as np
 from safetensors.numpy import save_file
 
 import urbannav_jax
-from urbannav_jax import atomic
+from urbannav_jax import atomic, run_files
 from urbannav_jax import config as config_lib
 from urbannav_jax.data.batch import Batch
 from urbannav_jax.export import encoders as encoders_lib
@@ -47,7 +47,6 @@ from urbannav_jax.export.inference import (
 from urbannav_jax.models import policy
 from urbannav_jax.runtime import bundle
 from urbannav_jax.runtime.bundle import BundleError, TensorSpec
-from urbannav_jax.training import run_files
 
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
 PRECISIONS = ("float32", "bfloat16")

@@ -24,11 +24,10 @@ import jax
 import numpy as np
 from safetensors.numpy import save_file
 
-from urbannav_jax import atomic
+from urbannav_jax import atomic, run_files
 from urbannav_jax.export.features import FeatureSource
 from urbannav_jax.runtime import bundle
 from urbannav_jax.runtime.bundle import BundleError
-from urbannav_jax.training import run_files
 
 VISION_FILE, VISION_PARAMS = "vision_encoder.jaxexport", "vision_encoder.safetensors"
 TEXT_FILE, TEXT_PARAMS = "text_encoder.jaxexport", "text_encoder.safetensors"

@@ -6,7 +6,7 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import NamedTuple
 
 from urbannav_jax.data.store import FeatureStore
 from urbannav_jax.errors import UserError
@@ -14,14 +14,21 @@ from urbannav_jax.official.layout import DEFAULT_POSE_STRIDE
 from urbannav_jax.official.splits import load_split
 from urbannav_jax.official.validate import ValidationReport
 
-if TYPE_CHECKING:
-    from urbannav_jax.extract.shards import Shard
-
 _SPLIT_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}")
 
 
 class ExtractError(UserError, RuntimeError):
     """Bad input to the extraction or a work directory it cannot resume."""
+
+
+class Shard(NamedTuple):
+    """Job ``index`` of ``count`` (0 <= index < count): ``--shard I/N`` (``shards.parse_shard``)."""
+
+    index: int
+    count: int
+
+    def __str__(self) -> str:
+        return f"{self.index}/{self.count}"
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """The frozen encoders of an extraction run: DINOv2 data parallel over the devices, CLIP text.
 
 The vision encoder is the package's DINOv2 with its weights replicated over the training mesh
-(``training.distributed``) and each batch split along its rows, jitted once through
+(``urbannav_jax.distributed``) and each batch split along its rows, jitted once through
 ``encoders.frozen.FrozenParams``; the caller overlaps host and device work with
 ``encoders.frozen.dispatch_ahead``.
 """
@@ -49,10 +49,10 @@ class ShardedVision:
         import jax
         import jax.numpy as jnp
 
+        from urbannav_jax.distributed import batch_sharded, make_mesh, replicated
         from urbannav_jax.encoders import dinov2
         from urbannav_jax.encoders.frozen import FrozenParams, parse_dtype
         from urbannav_jax.encoders.hf_checkpoint import SafetensorsWeights, checkpoint_dir, read_config
-        from urbannav_jax.training.distributed import batch_sharded, make_mesh, replicated
 
         directory = checkpoint_dir(path)
         compute = parse_dtype(dtype)

@@ -20,23 +20,13 @@ from typing import NamedTuple
 import numpy as np
 
 from urbannav_jax import atomic
-from urbannav_jax.extract.options import ExtractError
+from urbannav_jax.extract.options import ExtractError, Shard
 
 PART_SCHEMA = "urbannav-extract-part/1"
 SHARD_FILE = "shard.json"  # written with the part: which shard, its trajectories, the assembly options
 COMPLETE_FILE = "complete.json"  # written last, once every trajectory of the part is encoded or failed
 MERGED_FILE = "merged.json"  # written by the merge once the store it went into is published
 _PART_RE = re.compile(r"(?P<split>.+)\.part-(?P<index>\d+)-of-(?P<count>\d+)")
-
-
-class Shard(NamedTuple):
-    """Job ``index`` of ``count`` (0 <= index < count)."""
-
-    index: int
-    count: int
-
-    def __str__(self) -> str:
-        return f"{self.index}/{self.count}"
 
 
 def parse_shard(text: str) -> Shard:

@@ -326,7 +326,7 @@ def import_checkpoint(ckpt: Path, cfg: config_lib.Config, out: Path) -> tuple[co
 
     Both are written into a staging directory beside ``out`` that is renamed into place last, so
     a failure at any point leaves no half-made run directory."""
-    from urbannav_jax.training import run_files
+    from urbannav_jax import run_files
 
     out = Path(out)
     check_out(out)  # before reading the checkpoint: a rejected command costs nothing

@@ -1,8 +1,9 @@
 """The paper's adapted baselines as policy choices (docs/REFERENCE.md, "Baselines"):
 ``model.policy=vint_clip | nomad_clip | lelan``, on the same precomputed features as UrbanNav.
 
-``models/policy.py`` hands these configs to ``init`` / ``forward`` here; the outputs are the
-policy's ``Outputs``: waypoints (B, P, 2) in step units and an arrival logit (B,) from every
+Each registers its ``init`` / ``forward`` with ``models/registry.py``, through which
+``models/policy.py`` hands it these configs; the outputs are the ``Outputs`` every model returns
+(``models/outputs.py``): waypoints (B, P, 2) in step units and an arrival logit (B,) from every
 baseline, unit headings from ViNT only (its ``learn_angle`` pair; ``model.orientation_head``
 switches it), no hallucinated features (none of them has that head, so ``loss.w_hall`` does
 nothing), and, for NoMaD in train mode, the predicted and true diffusion noise.
@@ -25,7 +26,8 @@ import jax
 import jax.numpy as jnp
 
 from urbannav_jax.config import PUBLISHED_BASELINE_WIDTH, ModelConfig, baseline_width
-from urbannav_jax.models import lelan, nomad, vint
+from urbannav_jax.models import lelan, nomad, registry, vint
+from urbannav_jax.models.outputs import Outputs
 
 BASELINES = ("vint_clip", "nomad_clip", "lelan")
 PUBLISHED_WIDTH = PUBLISHED_BASELINE_WIDTH
@@ -82,10 +84,8 @@ def horizon(variables: dict[str, Any], cfg: ModelConfig) -> int:
 
 def forward(variables: dict[str, Any], obs: jax.Array, text: jax.Array, cfg: ModelConfig, *, train: bool,
             rng: jax.Array | None, waypoints: jax.Array | None = None):
-    """The baseline on bare arrays -> ``policy.Outputs``. NoMaD in train mode needs the GT
+    """The baseline on bare arrays -> ``Outputs``. NoMaD in train mode needs the GT
     ``waypoints`` (its targets) and ``rng``; in eval mode it samples from ``model.sample_seed``."""
-    from urbannav_jax.models.policy import Outputs
-
     batch_stats = variables.get("batch_stats", {})
     module = make_module(cfg, horizon(variables, cfg))
     rngs = {}
@@ -117,3 +117,7 @@ def forward(variables: dict[str, Any], obs: jax.Array, text: jax.Array, cfg: Mod
         return Outputs(way, headings, arrival, None, batch_stats)
     way, arrival = out
     return Outputs(way, None, arrival, None, batch_stats)
+
+
+for _name in BASELINES:
+    registry.register(_name, init, forward)

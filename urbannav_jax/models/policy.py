@@ -42,7 +42,7 @@ authors' slice there yields C-1 tokens for P targets), through a Linear A -> D_v
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from typing import Any
 
 import flax.errors
 import flax.linen as nn
@@ -50,39 +50,12 @@ import jax
 import jax.numpy as jnp
 
 from urbannav_jax.config import ModelConfig
-from urbannav_jax.models import film_image, layers
+from urbannav_jax.models import film_image, layers, registry
+from urbannav_jax.models.outputs import Outputs
 
 ORIENTATION_EPS = 1e-6
 MISSING_IMAGE = ("Batch.image: model.fusion='film_image' reads the current frame's pixels (B, S, S, 3) uint8, "
                  "got None (ask the pipeline for them: with_image=True)")
-
-
-class Outputs(NamedTuple):
-    """Policy outputs, all float32 whatever the compute dtype.
-
-    waypoints     (B, P, 2)    future positions in the current frame, step units
-    orientation   (B, P, 2)    unit motion headings per future step, or None (no head)
-    arrival_logit (B,)         logit of "the goal is reached"
-    features      (B, P, D_v)  hallucinated features of the next P frames, or None
-    batch_stats   pytree       updated BatchNorm statistics when train=True, else the input ones
-    noise_pred    (B, P, 2)    model.policy=nomad_clip in train mode: the predicted diffusion noise,
-    noise_target  (B, P, 2)    and the noise it was made with (losses.py adds their MSE); else None
-    goal          (B, 2)       model.goal_head: the direction of the instruction's goal in the
-                               current frame [x, z] (unnormalised; losses.py scores its cosine); else None
-    modes         (B, K, P, 2) model.waypoint_modes = K > 1: every predicted path (``waypoints`` is
-    mode_logits   (B, K)       the best-scored one) and the scores; else None
-    """
-
-    waypoints: jax.Array
-    orientation: jax.Array | None
-    arrival_logit: jax.Array
-    features: jax.Array | None
-    batch_stats: Any
-    noise_pred: jax.Array | None = None
-    noise_target: jax.Array | None = None
-    goal: jax.Array | None = None
-    modes: jax.Array | None = None
-    mode_logits: jax.Array | None = None
 
 
 def _compute_dtype(cfg: ModelConfig) -> Any:
@@ -307,9 +280,8 @@ def init(rng: jax.Array, example_batch: Any, cfg: ModelConfig) -> dict[str, Any]
     _check_inputs(obs, text, past, image, cfg)
     if len(shape("waypoints")) != 3 or shape("waypoints")[-1] != 2:
         raise ValueError(f"Batch.waypoints: expected (B, P, 2), got shape {shape('waypoints')}")
-    if cfg.policy != "urbannav":  # the paper's baselines (models/baselines.py)
-        from urbannav_jax.models import baselines
-        return baselines.init(rng, obs, text, shape("waypoints")[1], cfg)
+    if cfg.policy != "urbannav":  # another family (the paper's baselines register in models/baselines.py)
+        return registry.family(cfg.policy).init(rng, obs, text, shape("waypoints")[1], cfg)
     module = make_module(cfg, d_v=obs.shape[-1], d_t=text.shape[-1], context=obs.shape[1],
                          pred=shape("waypoints")[1])
     # Eager on purpose: XLA takes seconds to compile the threefry draws of a jitted init, while
@@ -323,10 +295,9 @@ def apply(variables: dict[str, Any], batch: Any, cfg: ModelConfig, *, train: boo
     """Run the policy on ``batch.obs``, ``batch.text``, ``batch.past`` and, for film_image,
     ``batch.image`` (targets are not read, but by nomad_clip in train mode: its diffusion targets)."""
     if cfg.policy != "urbannav":
-        from urbannav_jax.models import baselines
         _check_inputs(batch.obs, batch.text, batch.past)
-        return baselines.forward(variables, batch.obs, batch.text, cfg, train=train, rng=rng,
-                                 waypoints=batch.waypoints)
+        return registry.family(cfg.policy).forward(variables, batch.obs, batch.text, cfg, train=train, rng=rng,
+                                                   waypoints=batch.waypoints)
     return forward(variables, batch.obs, batch.text, batch.past, cfg, train=train, rng=rng,
                    image=getattr(batch, "image", None))
 
@@ -338,8 +309,7 @@ def forward(variables: dict[str, Any], obs_BxCxDv: jax.Array, text_BxDt: jax.Arr
     ``image`` (B, S, S, 3) uint8 is read by film_image only."""
     _check_inputs(obs_BxCxDv, text_BxDt, past_BxCx2, image, cfg)
     if cfg.policy != "urbannav":
-        from urbannav_jax.models import baselines
-        return baselines.forward(variables, obs_BxCxDv, text_BxDt, cfg, train=train, rng=rng)
+        return registry.family(cfg.policy).forward(variables, obs_BxCxDv, text_BxDt, cfg, train=train, rng=rng)
     if not reads_pixels(cfg):
         image = None
     params = variables["params"]

@@ -182,7 +182,7 @@ def _pixels(store) -> Callable[[int, int], np.ndarray] | None:
     if store.has_frames:
         return frames_lib.StoreFrames(store)
     try:
-        return frames_lib.SynthFrames(store, frames_lib.SYNTH_DRAW_SIZE)
+        return frames_lib.generated_frames(store, 224)  # the embedded benchmark's full drawing size
     except frames_lib.FramesError:
         return None
 

@@ -346,8 +346,8 @@ class OracleDriver:
 
 def render_pixels(city, xz: np.ndarray, psi: float, clock: float, size: int) -> np.ndarray:
     """The current frame's RGB pixels for film_image policies, drawn as the training frames of the
-    benchmark are (``data.frames.SynthFrames``): smaller sizes drawn at SYNTH_DRAW_SIZE and area-averaged."""
-    from urbannav_jax.data.frames import SYNTH_DRAW_SIZE
+    benchmark are (``synth.frames.SynthFrames``): smaller sizes drawn at SYNTH_DRAW_SIZE and area-averaged."""
+    from urbannav_jax.synth.frames import SYNTH_DRAW_SIZE
 
     if size >= SYNTH_DRAW_SIZE:
         return picture.draw_frame(city, xz, psi, clock, size=size)

@@ -59,7 +59,7 @@ def drive_on_steps(policy: RunPolicy, how: str, enc: Encoders, sim: SimConfig) -
 
 def load_policy(run_dir: Path) -> tuple[RunPolicy, object]:
     """The run's policy and its config; the run must be trained on the embedded benchmark."""
-    from urbannav_jax.training.run_files import RunDir
+    from urbannav_jax.run_files import RunDir
 
     if not (run_dir / "config.yaml").is_file() or not (run_dir / "params.safetensors").is_file():
         raise ClosedLoopError(f"{run_dir}: expected a run directory with config.yaml and params.safetensors")

@@ -8,7 +8,8 @@ test_unseen) so that ``python train.py`` needs no download.
 Modules: ``city`` (street grid, sidewalks, landmark taxonomy, pedestrians), ``walks`` (routing
 and human-like kinematics, DPVO-style poses), ``render`` (visibility, pinhole boxes, goal events,
 visual features), ``picture`` (the camera's drawn RGB frames, for the pixel policy), ``language``
-(instructions, text encoder), ``build`` (splits and stores).
+(instructions, text encoder), ``build`` (splits and stores), ``frames`` (the stores' frame source,
+registered with ``data.frames`` on import).
 """
 
 from urbannav_jax.synth.build import (
@@ -25,6 +26,7 @@ from urbannav_jax.synth.build import (
     split_trajectory,
     split_walk,
 )
+from urbannav_jax.synth.frames import SynthFrames
 
-__all__ = ["ENCODERS", "SPLITS", "Encoders", "SynthTrajectory", "build_benchmark", "describe_split",
+__all__ = ["ENCODERS", "SPLITS", "Encoders", "SynthFrames", "SynthTrajectory", "build_benchmark", "describe_split",
            "ensure_benchmark", "generate_split", "parse_traj_id", "split_city", "split_trajectory", "split_walk"]

@@ -25,10 +25,9 @@ import jax
 import orbax.checkpoint as ocp
 from safetensors.numpy import load_file, save_file
 
-from urbannav_jax import atomic
+from urbannav_jax import atomic, run_files
 from urbannav_jax import config as config_lib
 from urbannav_jax.errors import UserError
-from urbannav_jax.training import run_files
 
 T = TypeVar("T")
 DAMAGED_DIR = "checkpoints-damaged"
@@ -40,14 +39,6 @@ class CheckpointMismatchError(UserError, RuntimeError):
 
 class NoRestorableCheckpointError(UserError, RuntimeError):
     """Every kept checkpoint of a run failed to restore."""
-
-
-def config_changes(saved: dict, cfg: config_lib.Config) -> list[str]:
-    """Dotted keys, other than the resumable ones, whose value differs between ``saved`` and ``cfg``."""
-    resumable = config_lib.resumable_keys()
-    now = {k: v for k, v, _ in config_lib.flat_items(cfg)}
-    before = {k: v for k, v, _ in config_lib.flat_items(config_lib.from_dict(saved, "checkpoint"))}
-    return sorted(k for k in now if k not in resumable and now[k] != before.get(k))
 
 
 def mismatch_error(where: Path | str, what: str, changed: list[str], run_path: Path | str) -> CheckpointMismatchError:
@@ -141,7 +132,7 @@ class Checkpointer:
 
     def _restore_step(self, step: int, state: Any, iterator, cfg: config_lib.Config):
         saved = self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-        changed = config_changes(saved["config"], cfg)
+        changed = run_files.config_changes(saved["config"], cfg)
         if changed:
             raise mismatch_error(self.directory, f"the checkpoint at step {step}", changed, self.directory.parent)
         abstract = jax.tree.map(
@@ -173,7 +164,7 @@ class Checkpointer:
         return found.value
 
     def _set_aside(self, steps: tuple[int, ...]) -> None:
-        from urbannav_jax.training import distributed
+        from urbannav_jax import distributed
 
         self._mngr.close()
         if not distributed.is_primary():  # one process renames on the shared storage, the rest wait

@@ -16,12 +16,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from urbannav_jax import atomic, tables
+from urbannav_jax import atomic, distributed, run_files, tables
 from urbannav_jax.config import CONTROLS, Config
 from urbannav_jax.errors import UserError
 from urbannav_jax.evaluation import baselines as baselines_lib
 from urbannav_jax.evaluation import rescore, scoring
-from urbannav_jax.training import distributed, loop, run_files
+from urbannav_jax.training import loop
 
 SYNTH_DATASET = "urbannav_synth"
 METRIC_KEYS = ("AOE", "MAOE", "ADE", "MADE")

@@ -54,14 +54,14 @@ import numpy as np
 from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from urbannav_jax import atomic, config_args, tables
+from urbannav_jax import atomic, config_args, distributed, run_files, tables
 from urbannav_jax import config as config_lib
 from urbannav_jax.data import pipeline
 from urbannav_jax.errors import UserError
 from urbannav_jax.evaluation import scoring
 from urbannav_jax.evaluation.predictions import policy_predictor
 from urbannav_jax.models import policy
-from urbannav_jax.training import distributed, event_writers, experiment, loop, losses, optim, run_files
+from urbannav_jax.training import event_writers, experiment, loop, losses, optim
 
 SWEEPABLE = ("loss.w_reg", "loss.w_ori", "loss.w_arr", "loss.w_hall", "loss.w_heading", "train.seed")
 # Prefixes (or keys) that change the shapes of the program or the batches it is fed.
