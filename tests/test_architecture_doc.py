@@ -95,7 +95,8 @@ def _third_party(names: set[str]) -> set[str]:
 
 
 @pytest.mark.parametrize("module, allowed", [
-    ("config.py", {"yaml"}),
+    *((f"config/{m}.py", {"yaml"}) for m in ("__init__", "fields", "data", "model", "training", "evaluation",
+                                             "curate", "schema", "loading", "validation")),
     ("errors.py", set()),
     ("atomic.py", set()),
     ("__init__.py", set()),
@@ -164,7 +165,7 @@ def _import_graph() -> dict[str, set[str]]:
 
 
 def _room(module: str) -> str:
-    """``urbannav_jax.data.store`` -> ``data/``; ``urbannav_jax.config`` -> ``config.py``."""
+    """``urbannav_jax.data.store`` -> ``data/``; ``urbannav_jax.tables`` -> ``tables.py``."""
     parts = module.split(".")
     if len(parts) == 1:
         return "urbannav_jax/"

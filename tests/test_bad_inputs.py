@@ -301,12 +301,21 @@ def test_train_py_and_console_script_subprocess(tmp_path):
 
 
 @family("configs")
-def test_every_value_rule_names_a_real_key():
-    keys = {k for k, _, _ in config_lib.flat_items(config_lib.Config())}
-    assert set(config_lib.VALUE_RULES) <= keys
+def test_every_field_rule_rejects_a_value_with_one_line_naming_the_key():
+    """Each range rule sits on its field (``knob``); each one, set from the command line to a
+    value outside it, is the one-line error naming the override, the key and the range."""
     config_lib.validate(config_lib.Config())  # the defaults pass their own rules
     for name in ("small.yaml", "official.yaml"):
         config_lib.load_config(REPO / "configs" / name)
+    types = {k: tp for k, _, tp in config_lib.flat_items(config_lib.Config())}
+    candidates = {int: (-2, 0, 3, 200), float: (-1.0, 0.0, 1.5, 200.0), str: ("9:1",)}
+    rules = config_lib.value_rules()
+    assert len(rules) > 100 and {"train.steps", "model.attn_dim", "curate.vlm_hfov_deg"} <= set(rules)
+    for key, rule in rules.items():
+        bad = next(v for v in candidates[types[key]] if not rule.check(v))
+        with pytest.raises(config_lib.ConfigError) as e:
+            config_lib.load_config(overrides=[f"{key}={bad}"])
+        assert str(e.value) == f"override '{key}={bad}': {key}={bad!r}: expected {rule.expected}"
 
 
 @family("configs")

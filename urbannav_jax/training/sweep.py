@@ -134,7 +134,7 @@ def split_grid(tokens: typing.Sequence[str]) -> tuple[list[str], list[Axis]]:
         parts = [p.strip() for p in raw.split(",")]
         if any(not p for p in parts):
             raise SweepError(f"grid {text!r}: an empty value; expected {key}=v1,v2,...")
-        values = tuple(config_lib._coerce(config_lib.yaml_value(p, f"grid {text!r}"), tp, f"grid {text!r}")
+        values = tuple(config_lib.coerce(config_lib.yaml_value(p, f"grid {text!r}"), tp, f"grid {text!r}")
                        for p in parts)
         if len(set(values)) != len(values):
             raise SweepError(f"grid {text!r}: a value is given twice")
