@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from urbannav_jax.data.store import FeatureStore, StoreWriter, Target
+from urbannav_jax.data.store import FeatureStore, Target
+from urbannav_jax.data.store_writer import StoreWriter
 
 D_V, D_T, FRAMES_PER_TRAJ = 1024, 512, 120
 

@@ -38,7 +38,8 @@ from urbannav_jax import (
 )
 from urbannav_jax.config import SamplerConfig  # noqa: E402
 from urbannav_jax.data import pipeline, sampling  # noqa: E402
-from urbannav_jax.data.store import FeatureStore, StoreWriter, Target  # noqa: E402
+from urbannav_jax.data.store import FeatureStore, Target  # noqa: E402
+from urbannav_jax.data.store_writer import StoreWriter  # noqa: E402
 
 
 def make_random_store(path: Path, n_traj: int, frames: int, d_v: int, d_t: int, seed: int = 0) -> None:

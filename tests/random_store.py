@@ -4,7 +4,8 @@ from pathlib import Path
 
 import numpy as np
 
-from urbannav_jax.data.store import FeatureStore, StoreWriter, Target
+from urbannav_jax.data.store import FeatureStore, Target
+from urbannav_jax.data.store_writer import StoreWriter
 
 
 def make_random_store(path: Path, *, n_traj: int = 12, frames: int = 80, d_v: int = 16, d_t: int = 8,

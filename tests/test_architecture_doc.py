@@ -103,6 +103,8 @@ def _third_party(names: set[str]) -> set[str]:
     ("metrics.py", {"numpy"}),
     ("tables.py", set()),
     ("data/store.py", {"numpy"}),
+    ("data/store_format.py", {"numpy"}),
+    ("data/store_writer.py", {"numpy"}),
     ("data/geometry.py", {"numpy"}),
     ("data/sampling.py", {"numpy"}),
 ])

@@ -7,7 +7,8 @@ from random_store import make_random_store
 from urbannav_jax.config import SamplerConfig
 from urbannav_jax.data import pipeline
 from urbannav_jax.data.sampling import decision_starts, headings, usable_goals
-from urbannav_jax.data.store import FeatureStore, StoreWriter, Target
+from urbannav_jax.data.store import FeatureStore, Target
+from urbannav_jax.data.store_writer import StoreWriter
 
 CFG = SamplerConfig()
 

@@ -58,7 +58,8 @@ def test_published_caption_names_the_official_mode():
 
 
 def _store_with_frames(path, seed, size=16, n_traj=6, frames=60):
-    from urbannav_jax.data.store import StoreWriter, Target
+    from urbannav_jax.data.store import Target
+    from urbannav_jax.data.store_writer import StoreWriter
 
     rng = np.random.default_rng(seed)
     with StoreWriter(path, d_v=16, d_t=8, encoders={"visual": "random", "text": "random"}) as w:

@@ -20,7 +20,8 @@ from urbannav_jax.data.frames import (
     decode_frame,
     frame_source,
 )
-from urbannav_jax.data.store import FeatureStore, StoreError, StoreWriter, Target
+from urbannav_jax.data.store import FeatureStore, StoreError, Target
+from urbannav_jax.data.store_writer import StoreWriter
 from urbannav_jax.synth import build_benchmark, split_trajectory
 from urbannav_jax.synth.city import COLORS
 from urbannav_jax.synth.frames import SynthFrames

@@ -23,7 +23,8 @@ from urbannav_jax.data.pipeline import (
     train_dataset,
 )
 from urbannav_jax.data.sampling import build_sample, usable_goals
-from urbannav_jax.data.store import StoreError, StoreWriter, Target
+from urbannav_jax.data.store import StoreError, Target
+from urbannav_jax.data.store_writer import StoreWriter
 
 D_V, D_T, FRAMES = 8, 4, 80
 CFG = SamplerConfig()

@@ -18,7 +18,8 @@ from urbannav_jax.data.sampling import (
     usable_goals,
     usable_trajectories,
 )
-from urbannav_jax.data.store import FeatureStore, StoreWriter, Target
+from urbannav_jax.data.store import FeatureStore, Target
+from urbannav_jax.data.store_writer import StoreWriter
 
 D_V, D_T, STRIDE, STEP = 3, 2, 5, 0.5
 CFG = SamplerConfig()

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from urbannav_jax.data import store as store_mod
-from urbannav_jax.data.store import FeatureStore, StoreError, StoreWriter, Target, open_splits
+from urbannav_jax.data import store_writer
+from urbannav_jax.data.store import FeatureStore, StoreError, Target, open_splits
+from urbannav_jax.data.store_writer import StoreWriter
 
 D_V, D_T, STRIDE = 4, 3, 5
 
@@ -101,7 +103,7 @@ def test_traj_len_truncates_at_first_nan_and_step_scale(small):
 
 
 def test_text_features_called_in_chunks(tmp_path, monkeypatch):
-    monkeypatch.setattr(store_mod, "TEXT_CHUNK", 2)
+    monkeypatch.setattr(store_writer, "TEXT_CHUNK", 2)
     calls = []
     st = write_small(tmp_path / "s", calls)
     assert [len(c) for c in calls] == [2, 1]

@@ -180,7 +180,8 @@ def frame_source(data_cfg: Any, store: FeatureStore) -> FrameSource:
     cfg = getattr(data_cfg, "data", data_cfg)
     kind, size, frames_dir = cfg.frames, int(cfg.frame_size), cfg.frames_dir
     if kind == "auto":
-        kind = "store" if store.has_frames else "synth" if _drawer(store_generator(store)) is not None else "layout" if frames_dir else None
+        drawn = _drawer(store_generator(store)) is not None
+        kind = "store" if store.has_frames else "synth" if drawn else "layout" if frames_dir else None
         if kind is None:
             raise FramesError(f"{store.path}: the film_image policy needs pixels, but this store holds no "
                               "frames; set data.frames_dir to the folder holding <traj_id>/<frame:04d>.jpg "

@@ -15,7 +15,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 import numpy as np
 
 from urbannav_jax import __version__
-from urbannav_jax.data.store import FeatureStore, StoreError, StoreWriter, Target
+from urbannav_jax.data.store import FeatureStore, StoreError, Target
+from urbannav_jax.data.store_writer import StoreWriter
 from urbannav_jax.extract.options import ExtractError, ExtractOptions
 from urbannav_jax.extract.parallel import ordered_threaded_map
 from urbannav_jax.extract.plan import EXTRACTOR, SplitJob

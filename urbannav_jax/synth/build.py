@@ -18,7 +18,8 @@ from typing import NamedTuple
 import numpy as np
 
 from urbannav_jax.config import SynthConfig, to_dict
-from urbannav_jax.data.store import MANIFEST, FeatureStore, StoreWriter, Target
+from urbannav_jax.data.store import MANIFEST, FeatureStore, Target
+from urbannav_jax.data.store_writer import StoreWriter
 from urbannav_jax.synth.city import City, Concepts, generate_city
 from urbannav_jax.synth.language import TextEncoder, instructions
 from urbannav_jax.synth.render import GoalEvent, SceneProjection, add_noise, goal_events
