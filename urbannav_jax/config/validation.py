@@ -9,8 +9,9 @@ import math
 import typing
 from typing import Any
 
+from urbannav_jax.config.data import DataConfig
 from urbannav_jax.config.fields import ConfigError
-from urbannav_jax.config.model import baseline_width
+from urbannav_jax.config.model import ModelConfig, baseline_width
 from urbannav_jax.config.schema import Config, flat_items, value_rules
 
 
@@ -68,7 +69,19 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
         dims = _get(cfg, key)
         if any(d < 1 for d in dims):
             fail(key, f"{key}={list(dims)!r}: expected widths > 0")
-    d, m, t, e = cfg.data, cfg.model, cfg.train, cfg.eval
+    _check_splits(cfg.data, fail)
+    _check_model(cfg.model, sources, fail)
+    if cfg.sampler.search_lower > cfg.sampler.search_upper:
+        fail("sampler.search_lower", f"sampler.search_lower={cfg.sampler.search_lower} > "
+             f"sampler.search_upper={cfg.sampler.search_upper}: expected lower <= upper")
+    _check_run(cfg, fail)
+    return cfg
+
+
+Fail = typing.Callable[[str, str], typing.NoReturn]
+
+
+def _check_splits(d: DataConfig, fail: Fail) -> None:
     splits = d.eval_splits
     if any(not s.strip() for s in splits):
         fail("data.eval_splits", f"data.eval_splits={list(splits)!r}: expected non-empty split names")
@@ -77,6 +90,9 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
     if d.train_split in splits:
         fail("data.eval_splits", f"data.eval_splits={list(splits)!r} holds the train split "
              f"data.train_split={d.train_split!r}: a model would be scored on its training data")
+
+
+def _check_model(m: ModelConfig, sources: dict[str, str], fail: Fail) -> None:
     if m.attn_dim % m.num_heads:
         fail("model.attn_dim" if "model.attn_dim" in sources else "model.num_heads",
              f"model.attn_dim={m.attn_dim} is not divisible by model.num_heads={m.num_heads}")
@@ -98,9 +114,6 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
         if not m.unet_dims or any(w < 8 or w % 8 for w in m.unet_dims):
             fail("model.unet_dims", f"model.unet_dims={list(m.unet_dims)!r}: expected widths that are multiples "
                  "of 8 (GroupNorm of 8 groups)")
-    if cfg.sampler.search_lower > cfg.sampler.search_upper:
-        fail("sampler.search_lower", f"sampler.search_lower={cfg.sampler.search_lower} > "
-             f"sampler.search_upper={cfg.sampler.search_upper}: expected lower <= upper")
     # The authors' CNN groups 16 channels per GroupNorm: every width of it must be a multiple.
     for key, widths in (("model.image_channels", (m.image_channels,)), ("model.image_widths", m.image_widths)):
         if not widths or any(w < 16 or w % 16 for w in widths):
@@ -110,6 +123,11 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
         fail("model.image_blocks" if m.image_blocks < 1 else "model.image_size",
              f"model.image_blocks={m.image_blocks}, model.image_size={m.image_size}: expected >= 1 block "
              "and an image of at least 8 pixels")
+
+
+def _check_run(cfg: Config, fail: Fail) -> None:
+    """The optimizer, the processes, the recorded samples and the named controls."""
+    t, m, e = cfg.train, cfg.model, cfg.eval
     if cfg.optim.authors_t_max < 1:
         fail("optim.authors_t_max", f"optim.authors_t_max={cfg.optim.authors_t_max}: expected a positive T_max")
     dist = cfg.dist
@@ -129,4 +147,3 @@ def validate(cfg: Config, sources: dict[str, str] | None = None) -> Config:
     for key, names in (("train.controls", t.controls), ("eval.baselines", e.baselines)):
         if len(set(names)) != len(names):
             fail(key, f"{key}={list(names)!r}: a name is given twice")
-    return cfg

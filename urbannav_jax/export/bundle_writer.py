@@ -206,6 +206,50 @@ def self_check(kind: str, got: dict[str, np.ndarray], want: dict[str, np.ndarray
     return diff
 
 
+def _check_request(run_dir: Path, out_dir: Path, platforms: Sequence[str], onnx: bool, precision: str | None,
+                   jax_params: str) -> tuple[run_files.RunDir, str, tuple[str, ...]]:
+    """Every option and the run checked before any work: (the run, its precision, the platforms)."""
+    check_run_dir(run_dir)
+    run = run_files.RunDir(run_dir)
+    precision = precision or run.config.model.dtype
+    platforms = check_options(platforms, precision)
+    if jax_params not in JAX_PARAMS:
+        raise ExportError(f"--jax-params: expected one of {', '.join(JAX_PARAMS)}, got {jax_params!r}")
+    check_out_dir(out_dir)
+    if onnx and precision != "float32":
+        raise ExportError(f"--precision {precision}: ONNX Runtime's CPU kernels take no {precision} Einsum/MatMul "
+                          "(the model would not load); pass --no-onnx, or --precision float32 for the ONNX model")
+    if onnx:
+        features_lib.require_module("jax2onnx", "--no-onnx")
+        features_lib.require_module("onnxruntime", "--no-onnx")
+    return run, precision, platforms
+
+
+def _manifest(run_dir: Path, precision: str, cfg, dims, ins, outs, features, encoder_entries: dict,
+              entries: dict, diffs: dict) -> dict[str, Any]:
+    """``manifest.json`` but its file hashes and seal: what the bundle holds and how it was made."""
+    return {
+        "format": bundle.BUNDLE_FORMAT,
+        "schema_version": bundle.SCHEMA_VERSION,
+        "project_version": urbannav_jax.__version__,
+        "exported_with": {"jax": jax.__version__, "python": platform.python_version()},
+        "source_run": str(run_dir.resolve()),
+        "precision": precision,
+        "config": config_lib.to_dict(cfg),
+        "model": {"fusion": cfg.model.fusion, **dims._asdict(), "text_blind": cfg.train.text_blind},
+        "inputs": [s.to_json() for s in ins],
+        "outputs": [s.to_json() for s in outs],
+        "step_length_m": {"input": bundle.STEP_LENGTH_M, "typical": features.typical_step_length_m,
+                          "note": "per-sample input; 'typical' is the training store's median walk step"},
+        "features": features.to_json(),
+        "encoders": encoder_entries,
+        "policy": entries,
+        "example": {"file": bundle.EXAMPLE_FILE, "batch": EXAMPLE_BATCH,
+                    "max_abs_diff_at_export": diffs,
+                    "note": "outputs/* computed by the training-side policy.apply"},
+    }
+
+
 # ----------------------------------------------------------------------------- the entry point
 
 
@@ -223,21 +267,8 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, platfo
     holds the weights a second time).
     """
     run_dir, out_dir = Path(run_dir), Path(out_dir)
-    check_run_dir(run_dir)
-    run = run_files.RunDir(run_dir)
+    run, precision, platforms = _check_request(run_dir, out_dir, platforms, onnx, precision, jax_params)
     cfg_trained = run.config
-    precision = precision or cfg_trained.model.dtype
-    platforms = check_options(platforms, precision)
-    if jax_params not in JAX_PARAMS:
-        raise ExportError(f"--jax-params: expected one of {', '.join(JAX_PARAMS)}, got {jax_params!r}")
-    check_out_dir(out_dir)
-    if onnx and precision != "float32":
-        raise ExportError(f"--precision {precision}: ONNX Runtime's CPU kernels take no {precision} Einsum/MatMul "
-                          "(the model would not load); pass --no-onnx, or --precision float32 for the ONNX model")
-    if onnx:
-        features_lib.require_module("jax2onnx", "--no-onnx")
-        features_lib.require_module("onnxruntime", "--no-onnx")
-
     cfg, variables = with_precision(cfg_trained, run.load_variables(), precision)
     dims = infer_dims(variables["params"], cfg)
     check_params_fit(variables, cfg, dims)
@@ -278,26 +309,7 @@ def export_bundle(run_dir: str | os.PathLike, out_dir: str | os.PathLike, platfo
             with open(p, "wb") as f:
                 np.savez(f, **{bundle.EXAMPLE_INPUT_PREFIX + k: v for k, v in example.items()},
                          **{bundle.EXAMPLE_OUTPUT_PREFIX + k: v for k, v in expected.items()})
-        manifest = {
-            "format": bundle.BUNDLE_FORMAT,
-            "schema_version": bundle.SCHEMA_VERSION,
-            "project_version": urbannav_jax.__version__,
-            "exported_with": {"jax": jax.__version__, "python": platform.python_version()},
-            "source_run": str(run_dir.resolve()),
-            "precision": precision,
-            "config": config_lib.to_dict(cfg),
-            "model": {"fusion": cfg.model.fusion, **dims._asdict(), "text_blind": cfg.train.text_blind},
-            "inputs": [s.to_json() for s in ins],
-            "outputs": [s.to_json() for s in outs],
-            "step_length_m": {"input": bundle.STEP_LENGTH_M, "typical": features.typical_step_length_m,
-                              "note": "per-sample input; 'typical' is the training store's median walk step"},
-            "features": features.to_json(),
-            "encoders": encoder_entries,
-            "policy": entries,
-            "example": {"file": bundle.EXAMPLE_FILE, "batch": EXAMPLE_BATCH,
-                        "max_abs_diff_at_export": diffs,
-                        "note": "outputs/* computed by the training-side policy.apply"},
-        }
+        manifest = _manifest(run_dir, precision, cfg, dims, ins, outs, features, encoder_entries, entries, diffs)
         manifest["files"] = {str(p.relative_to(tmp)): bundle.sha256_file(p)
                              for p in sorted(tmp.rglob("*")) if p.is_file()}
         manifest = bundle.seal_manifest(manifest)

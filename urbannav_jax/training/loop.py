@@ -369,11 +369,61 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     run = check_run_dir(cfg)
     if run.finished:
         return _finished_results(run, cfg)
+    t = _prepare(cfg, run, progress)
+    end = min(t.steps, cfg.train.stop_after) if cfg.train.stop_after > 0 else t.steps
+    stopped, notice = _run_steps(t, end)
+    if stopped < end:
+        run.close_event_writers()
+        return _preempted(cfg, notice, stopped, t.steps, t.ckpt)
+    if end < t.steps:
+        print(f"{cfg.train.name}: stopped at step {end} of {t.steps} (train.stop_after={cfg.train.stop_after}); "
+              "run the same command without train.stop_after (or with a larger one) to resume", flush=True)
+        run.close_event_writers()
+        return {"name": cfg.train.name, "stopped_at": end, "steps": t.steps}
+    results: dict[str, Any] = {"name": cfg.train.name, "steps": t.steps, "train_goals": t.num_goals,
+                               "resumed_from": t.start, "num_params": policy.count_params(t.state.params)}
+    if t.val_set is not None:
+        results["val"] = t.validate(t.steps)
+    variables = {"params": t.state.params, "batch_stats": t.state.batch_stats}
+    results["splits"] = scoring.evaluate_variables(variables, cfg, t.mesh, t.data.eval_stores)
+    results["params_sha256"] = run.save_params(variables)
+    run.write_results(results)
+    run.close_event_writers()
+    return results
+
+
+@dataclasses.dataclass
+class _Training:
+    """One run between its setup and its results: what the step loop reads, and the state it advances."""
+
+    cfg: Config
+    run: run_files.RunDir
+    data: Datasets
+    mesh: Any
+    steps: int
+    num_goals: int
+    start: int
+    state: TrainState
+    iterator: Any
+    step_key: jax.Array
+    compiled: Any
+    ckpt: checkpointing.Checkpointer
+    log: _TrainLog
+    val_set: Any
+    best: checkpointing.BestCheckpoint
+
+    def validate(self, step: int) -> dict:
+        res = _evaluate(self.state, self.cfg, self.mesh, self.data.train, self.val_set)
+        self.run.log({"step": step, "split": "val", **scoring.headline(res)})
+        self.best.offer(step, res, {"params": self.state.params, "batch_stats": self.state.batch_stats})
+        return res
+
+
+def _prepare(cfg: Config, run: run_files.RunDir, progress: bool | None) -> _Training:
+    """Data, mesh, optimizer, the initial or restored state, the compiled step and the logs."""
     data = open_datasets(cfg)
     mesh = distributed.make_mesh(fsdp=cfg.train.fsdp)
     local_batch = distributed.check_batch_size(cfg.train.batch_size, mesh)
-    data_sharding = distributed.batch_sharded(mesh)
-
     train_ds = pipeline.train_dataset(
         data.train, cfg.sampler, seed=data_seed(cfg), batch_size=local_batch,
         trajectories=data.train_trajectories,
@@ -403,10 +453,8 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     if distributed.is_primary():
         run.event_writers = event_writers.open_event_writers(cfg.train.log_to, run.path, purge_step=start + 1,
                                                              config=dataclasses.asdict(cfg))
-
-    # The text-blind control's batches get their zero instruction here, on the host, so that it
-    # runs (and reuses) the policy's very program.
-    blind = cfg.train.text_blind
+    # The text-blind control's batches get their zero instruction on the host (``_run_steps``), so
+    # that it runs (and reuses) the policy's very program.
     compiled = compile_train_step(cfg, tx, mesh, state, example, step_key, text_blind=False)
     show = (cfg.train.progress if progress is None else progress) and distributed.is_primary()
     log = _TrainLog(run, cfg.train.batch_size, run_files.progress_bar(
@@ -414,75 +462,58 @@ def train_and_evaluate(cfg: Config, *, progress: bool | None = None) -> dict:
     val_set = pipeline.build_eval_set(
         data.train, cfg.sampler, seed=cfg.data.eval_seed, trajectories=data.val_trajectories
     ) if len(data.val_trajectories) else None
+    return _Training(cfg, run, data, mesh, steps, num_goals, start, state, iterator, step_key, compiled, ckpt,
+                     log, val_set, _best_checkpoint(run, cfg, val_set))
 
-    best = _best_checkpoint(run, cfg, val_set)
 
-    def validate(step: int) -> dict:
-        res = _evaluate(state, cfg, mesh, data.train, val_set)
-        run.log({"step": step, "split": "val", **scoring.headline(res)})
-        best.offer(step, res, {"params": state.params, "batch_stats": state.batch_stats})
-        return res
+def _run_steps(t: _Training, end: int) -> tuple[int, preemption.PreemptionNotice]:
+    """Steps ``t.start + 1 .. end``, logging, validating and checkpointing on their schedules;
+    returns the step reached (``end``, or the one a preemption notice stopped after) and the notice.
+    The last step reached is always checkpointed."""
+    cfg, train = t.cfg, t.cfg.train
+    data_sharding = distributed.batch_sharded(t.mesh)
 
-    end = min(steps, cfg.train.stop_after) if cfg.train.stop_after > 0 else steps
     def reported(done: int) -> bool:  # a step whose metrics are logged or checked before a save
-        return (done % cfg.train.log_every == 0 or done == end
-                or bool(cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0))
+        return (done % train.log_every == 0 or done == end
+                or bool(train.checkpoint_every and done % train.checkpoint_every == 0))
 
-    stopped = end  # the step the loop reached: ``end``, or the step a preemption notice ended
-    profiler = profiling.StepProfiler(profile_window(cfg), run.path / "profile", enabled=distributed.is_primary())
+    stopped = end
+    profiler = profiling.StepProfiler(profile_window(cfg), t.run.path / "profile", enabled=distributed.is_primary())
     try:
         with preemption.notice() as notice:
-            for step in range(start, end):
+            for step in range(t.start, end):
                 done = step + 1
                 profiler.before_step(step)
                 with profiling.annotate("data wait"):
-                    host = next(iterator)
-                    if blind:
+                    host = next(t.iterator)
+                    if train.text_blind:
                         host = host._replace(text=np.zeros_like(host.text))
                     batch = distributed.to_global(host, data_sharding)
                 with profiling.annotate("step"):
-                    before = snapshot(state.params) if reported(done) else None
-                    state, m = compiled(state, batch, step_key)
+                    before = snapshot(t.state.params) if reported(done) else None
+                    t.state, m = t.compiled(t.state, batch, t.step_key)
                     if before is not None:
-                        m = {**m, **_norms(state.params, before)}
-                profiler.after_step(done, state)
-                log.pending.append(m)
-                if done % cfg.train.log_every == 0 or done == end:
-                    log.flush(done)
-                if val_set is not None and cfg.train.eval_every and done % cfg.train.eval_every == 0 and done < steps:
-                    validate(done)
-                if cfg.train.checkpoint_every and done % cfg.train.checkpoint_every == 0 and done < steps:
-                    log.check(done)
-                    ckpt.save(done, state, iterator, cfg, run.log_bytes())
-                if _stop_for_notice(notice, done, cfg.train.log_every):
+                        m = {**m, **_norms(t.state.params, before)}
+                profiler.after_step(done, t.state)
+                t.log.pending.append(m)
+                if done % train.log_every == 0 or done == end:
+                    t.log.flush(done)
+                if t.val_set is not None and train.eval_every and done % train.eval_every == 0 and done < t.steps:
+                    t.validate(done)
+                if train.checkpoint_every and done % train.checkpoint_every == 0 and done < t.steps:
+                    t.log.check(done)
+                    t.ckpt.save(done, t.state, t.iterator, cfg, t.run.log_bytes())
+                if _stop_for_notice(notice, done, train.log_every):
                     stopped = done
-                    log.flush(done)  # the partial log window too: the resumed run will not replay it
+                    t.log.flush(done)  # the partial log window too: the resumed run will not replay it
                     break
-            log.check(stopped)
-            ckpt.save(stopped, state, iterator, cfg, run.log_bytes())
+            t.log.check(stopped)
+            t.ckpt.save(stopped, t.state, t.iterator, cfg, t.run.log_bytes())
     finally:
         profiler.stop()  # a window cut short (stop_after, preemption, an error) still writes its trace
-        log.bar.close()
-        ckpt.close()  # waits for a save in flight, so an error never leaves half a checkpoint
-    if stopped < end:
-        run.close_event_writers()
-        return _preempted(cfg, notice, stopped, steps, ckpt)
-    if end < steps:
-        print(f"{cfg.train.name}: stopped at step {end} of {steps} (train.stop_after={cfg.train.stop_after}); "
-              "run the same command without train.stop_after (or with a larger one) to resume", flush=True)
-        run.close_event_writers()
-        return {"name": cfg.train.name, "stopped_at": end, "steps": steps}
-
-    variables = {"params": state.params, "batch_stats": state.batch_stats}
-    results: dict[str, Any] = {"name": cfg.train.name, "steps": steps, "train_goals": num_goals,
-                               "resumed_from": start, "num_params": policy.count_params(state.params)}
-    if val_set is not None:
-        results["val"] = validate(steps)
-    results["splits"] = scoring.evaluate_variables(variables, cfg, mesh, data.eval_stores)
-    results["params_sha256"] = run.save_params(variables)
-    run.write_results(results)
-    run.close_event_writers()
-    return results
+        t.log.bar.close()
+        t.ckpt.close()  # waits for a save in flight, so an error never leaves half a checkpoint
+    return stopped, notice
 
 
 def _evaluate(state: TrainState, cfg: Config, mesh, store: FeatureStore, eval_set) -> dict:
