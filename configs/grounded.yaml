@@ -8,7 +8,7 @@
 #           `urbannav decision-windows RUN_DIR`), which configs/small.yaml does not.
 #           For the closed loop, configs/grounded_closed_loop.yaml adds the corner changes and 4x the steps.
 #
-# Why each change (docs/REFERENCE.md, "Reading the instruction at decisions"):
+# Why each change (docs/research/grounding.md):
 #   synth.walks_per_city 192   with 48 walks a city the policy memorises each training walk's turns
 #                              (as right with shuffled instructions as with the true ones)
 #   model.dropout 0.1          the same: less memorisation

@@ -8,8 +8,8 @@
 #           and its text-blind control for 8000 steps each (42 minutes on a 2-core CPU shared
 #           with a second such job).
 #
-# Why each change from configs/grounded.yaml (docs/REFERENCE.md, "Reading the instruction at
-# decisions" and "In closed loop: the side on the approach, and the agent's own states"):
+# Why each change from configs/grounded.yaml (docs/research/grounding.md, and its section "In
+# closed loop: the side on the approach, and the agent's own states"):
 #   model.film_context true    near a corner the goal is mostly in an earlier frame, not the current
 #                              one: every context frame is FiLM-modulated, so the text can find it
 #   sampler.context 12         8 frames cover 11 m of walk; 12 keep the frames from where the

@@ -66,11 +66,11 @@ def test_methods_are_compared_on_the_episodes_they_share():
     ("the turns gap is 17 points (p = 0.01)", (78, 139, 38, 97), 2),
     ("the success\ngap on routes with a decision 18 against 7 (p = 0.04)", (18, 570, 7, 570), 2),
 ])
-def test_the_p_values_the_reference_quotes_are_this_modules(quoted, counts, digits):
+def test_the_p_values_the_study_quotes_are_this_modules(quoted, counts, digits):
     from pathlib import Path
 
-    # docs/REFERENCE.md, "Reading the instruction at decisions"
-    reference = Path(__file__).resolve().parents[1] / "docs" / "REFERENCE.md"
+    # docs/research/grounding.md
+    reference = Path(__file__).resolve().parents[1] / "docs" / "research" / "grounding.md"
     text = reference.read_text(encoding="utf-8")
     assert quoted in text
     assert f"{sig.fisher_exact(*counts):.{digits}f}" == quoted.rsplit("p = ", 1)[1].rstrip(")")

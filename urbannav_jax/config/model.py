@@ -35,18 +35,18 @@ class ModelConfig:
     hallucination: bool = True  # False: no feature-hallucination head or loss (Table 3 ablation)
     # a head that points at the instruction's goal, trained (loss.w_goal) where the goal is in view; with
     # fusion=film it reads the FiLM-modulated current frame alone, so only the text can tell it which
-    # landmark is meant (docs/REFERENCE.md, "Reading the instruction at decisions"); not the authors'
+    # landmark is meant (docs/research/grounding.md); not the authors'
     goal_head: bool = False
     # fusion=film: the same FiLM blocks (and projection) modulate every context frame, not only the
     # current one. Close to a corner the named landmark has usually left the view, and only earlier
     # frames show on which side it was; unmodulated, those frames cannot say where the text's landmark
-    # stands (docs/REFERENCE.md, "Reading the instruction at decisions"); not the authors'
+    # stands (docs/research/grounding.md); not the authors'
     film_context: bool = False
     # > 1: the waypoint head predicts this many alternative paths and a score for each, trained
     # winner-takes-all (the path nearest the truth is regressed, the scores learn which it was),
     # and the best-scored path is the prediction. At a corner the walkers go several ways: one
-    # regressed path averages them and drives straight on (docs/REFERENCE.md, "Reading the
-    # instruction at decisions"); not the authors'
+    # regressed path averages them and drives straight on (docs/research/grounding.md);
+    # not the authors'
     waypoint_modes: int = knob(1, POSITIVE)
     pose_token: bool = False  # film/cross_attention: append the past-pose token (mlp always has it)
     num_freqs: int = knob(6, POSITIVE)  # polar/Fourier embedding of the past poses

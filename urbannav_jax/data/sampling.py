@@ -228,7 +228,7 @@ def decision_starts(store: FeatureStore, goal_indices: np.ndarray, cfg: SamplerC
     corner the goal has usually left a 120 degree view, and only the earlier frames show it. Uniform starts
     rarely land on such windows (4% of the embedded benchmark's), so a policy can learn to ignore
     the instruction at the turns it matters for; ``train.decision_share`` draws from them more often
-    (docs/REFERENCE.md, "Reading the instruction at decisions").
+    (docs/research/grounding.md).
     Goals without such a window are absent from the result.
     """
     t, h = cfg.context, cfg.pred

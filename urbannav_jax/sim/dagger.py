@@ -6,15 +6,14 @@ would take from there (DAgger: Ross, Gordon and Bagnell, AISTATS 2011).
 
 A policy trained on the walkers only ever sees the states walkers are in. In closed loop it comes to
 a corner later in the turn than a walker would, or a little off the walking line, and there the
-walkers' data says little about what to do (docs/REFERENCE.md, "Reading the instruction at
-decisions"). Here the run's policy drives episodes in the benchmark's training cities (the closed
-loop's ``seen`` split, with an episode seed apart from the closed loop's default). At each step it
-records what the policy was given (the context's features, the past poses, the instruction's
-feature) and labels it with the walkers' way from the agent's pose to the named landmark: the
-episode's route rounded as the walkers round theirs (``walks.walking_line``), at their pace (1 step
-a second, slower in the turns), from the agent's offset back to the walking line over
-``RETURN_M``. The hallucination targets are the features of that walk's next frames, seen from the
-same renderer with the same noise.
+walkers' data says little about what to do (docs/research/grounding.md). Here the run's policy
+drives episodes in the benchmark's training cities (the closed loop's ``seen`` split, with an
+episode seed apart from the closed loop's default). At each step it records what the policy was
+given (the context's features, the past poses, the instruction's feature) and labels it with the
+walkers' way from the agent's pose to the named landmark: the episode's route rounded as the walkers
+round theirs (``walks.walking_line``), at their pace (1 step a second, slower in the turns), from
+the agent's offset back to the walking line over ``RETURN_M``. The hallucination targets are the
+features of that walk's next frames, seen from the same renderer with the same noise.
 
 Kept are the states a walker's non-arrival sample could be in: at least ``search_lower + 1`` steps
 of walk from the goal (the arrival samples stay the walkers'), at most ``BEYOND_M`` farther from the
