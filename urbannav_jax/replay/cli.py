@@ -122,6 +122,20 @@ def text_feature_file(path: Path, d_t: int):
     return feature.reshape(-1).astype(np.float32)
 
 
+def _instruction(args, policy, d_t: int, store, goal) -> tuple[object, str]:
+    """(the goal's text feature, the instruction it says): from ``--text-feature``, from
+    ``--instruction`` through the bundle's (or ``--text-encoder``'s) CLIP, else the stored goal's."""
+    if args.text_feature is not None:
+        return text_feature_file(args.text_feature, d_t), args.instruction or str(args.text_feature)
+    if args.instruction is not None:
+        encode = features_lib.text_feature(policy, args.text_encoder, d_t, store)
+        if encode is None:
+            raise ReplayError("--instruction needs a text encoder: this bundle has none; pass --text-encoder "
+                              "CLIP_DIR (or --text-feature FILE.npy)")
+        return encode(args.instruction), args.instruction
+    return goal.text_feature, goal.instruction
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     _check(args)
@@ -135,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     spec = {s.name: s for s in policy.spec.inputs}
     d_v, d_t = int(spec[bundle.OBS_FEATURES].shape[2]), int(spec[bundle.TEXT_FEATURE].shape[1])
     image_size = int(spec[bundle.IMAGE].shape[1]) if bundle.IMAGE in spec else None  # film_image reads pixels too
-    store = None
+    store, goal = None, None
     if args.store is not None:
         from urbannav_jax.data.store import FeatureStore
 
@@ -160,17 +174,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ReplayError("navigator config poses=odometry: a replay of frames has no odometry; "
                               "use poses=dead_reckoning")
 
-    if args.text_feature is not None:
-        goal_feature = text_feature_file(args.text_feature, d_t)
-        instruction = args.instruction or str(args.text_feature)
-    elif args.instruction is not None:
-        encode = features_lib.text_feature(policy, args.text_encoder, d_t, store)
-        if encode is None:
-            raise ReplayError("--instruction needs a text encoder: this bundle has none; pass --text-encoder "
-                              "CLIP_DIR (or --text-feature FILE.npy)")
-        goal_feature, instruction = encode(args.instruction), args.instruction
-    else:
-        goal_feature, instruction = goal.text_feature, goal.instruction
+    goal_feature, instruction = _instruction(args, policy, d_t, store, goal)
     image = None
     if store is None:
         image = features_lib.image_feature(policy, args.vision_encoder, d_v)

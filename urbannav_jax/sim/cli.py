@@ -150,8 +150,8 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+def _check_args(args) -> Path:
+    """Every option checked before any work; returns the output directory."""
     if args.episodes < 1:
         raise ClosedLoopError(f"--episodes {args.episodes}: expected an integer >= 1")
     if not 0.0 <= args.arrival_threshold < 1.0:
@@ -169,6 +169,29 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or args.run_dir / "closed_loop"
     if out.exists() and not out.is_dir():
         raise ClosedLoopError(f"--out {out}: is a file; expected an output directory")
+    return out
+
+
+def _calibrate(methods: list[Method], how: str, enc: Encoders, sim: SimConfig) -> dict[str, dict]:
+    """Each policy's drive-on after its arrival rule fires, calibrated once per policy on its own
+    training walks (``drive_on_steps``); returns what each method's calibration found."""
+    calibration = {}
+    for m in methods:
+        if m.policy is not None:
+            key = id(m.policy)
+            if key not in calibration:
+                calibration[key] = drive_on_steps(m.policy, how, enc, sim)
+            m.drive_on = calibration[key][0]
+    drive_on = {m.name: calibration[id(m.policy)][1] for m in methods if m.policy is not None}
+    for method_name, rep in drive_on.items():
+        print(f"  {method_name}: drive on {rep['drive_on']}" + (f" steps after the arrival rule fires (fired on "
+              f"{rep['fired']} of {rep['approaches']} training-walk approaches)" if "fired" in rep else ""), flush=True)
+    return drive_on
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    out = _check_args(args)
     policy, cfg = load_policy(args.run_dir)
     others = [(path, *load_policy(path)) for path in args.compare]
     for path, _, c in others:
@@ -186,17 +209,7 @@ def main(argv: list[str] | None = None) -> int:
                     arrival_steps=args.arrival_steps, mode_memory=args.mode_memory)
     t0 = time.perf_counter()
     enc = Encoders.of(cfg.synth)
-    calibration = {}
-    for m in methods:
-        if m.policy is not None:
-            key = id(m.policy)
-            if key not in calibration:
-                calibration[key] = drive_on_steps(m.policy, args.drive_on, enc, sim)
-            m.drive_on = calibration[key][0]
-    drive_on = {m.name: calibration[id(m.policy)][1] for m in methods if m.policy is not None}
-    for method_name, rep in drive_on.items():  # not `name`: that is the run's own, used below
-        print(f"  {method_name}: drive on {rep['drive_on']}" + (f" steps after the arrival rule fires (fired on "
-              f"{rep['fired']} of {rep['approaches']} training-walk approaches)" if "fired" in rep else ""), flush=True)
+    drive_on = _calibrate(methods, args.drive_on, enc, sim)
     eps = [e for split in args.split for cond in args.conditions
            for e in episodes_lib.episode_set(cfg.synth, split, cond, args.episodes, args.seed)]
     print(f"closed loop: {len(eps)} episodes x {len(methods)} methods", flush=True)
