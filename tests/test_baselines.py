@@ -16,9 +16,9 @@ from urbannav_jax import distributed
 from urbannav_jax.models import baselines, diffusion, nomad, policy, vint
 from urbannav_jax.training import loop, optim
 
-TINY = ["model.baseline_dim=16", "model.baseline_layers=1", "model.baseline_heads=2", "model.unet_dims=8,8",
-        "model.unet_step_embed=8", "model.lelan_channels=16", "model.lelan_blocks=2", "optim.lr=1e-3",
-        "optim.warmup_steps=0"]
+TINY = ["model.baseline.dim=16", "model.baseline.layers=1", "model.baseline.heads=2", "model.baseline.unet_dims=8,8",
+        "model.baseline.unet_step_embed=8", "model.baseline.lelan_channels=16", "model.baseline.lelan_blocks=2",
+        "optim.lr=1e-3", "optim.warmup_steps=0"]
 POLICIES = baselines.BASELINES
 
 
@@ -109,7 +109,7 @@ def test_nomad_sampling_is_deterministic_per_seed():
     batch = golden_batch()
     a, b = predict(cfg, variables, batch), predict(cfg, variables, batch)
     np.testing.assert_array_equal(np.asarray(a.waypoints), np.asarray(b.waypoints))
-    other = tiny_cfg("nomad_clip", "model.sample_seed=7")
+    other = tiny_cfg("nomad_clip", "model.baseline.sample_seed=7")
     c = predict(other, variables, batch)
     assert c.waypoints.shape == (8, 8, 2)
     assert not np.allclose(np.asarray(a.waypoints), np.asarray(c.waypoints))
@@ -154,10 +154,10 @@ def test_goal_mask_hides_the_goal():
 def test_config_validation():
     with pytest.raises(config_lib.ConfigError, match="model.policy"):
         config_lib.load_config(None, ["model.policy=gnm"])
-    with pytest.raises(config_lib.ConfigError, match="model.unet_dims"):
-        config_lib.load_config(None, ["model.policy=nomad_clip", "model.unet_dims=12,24"])
-    with pytest.raises(config_lib.ConfigError, match="baseline_heads"):
-        config_lib.load_config(None, ["model.policy=vint_clip", "model.baseline_dim=30"])
+    with pytest.raises(config_lib.ConfigError, match="model.baseline.unet_dims"):
+        config_lib.load_config(None, ["model.policy=nomad_clip", "model.baseline.unet_dims=12,24"])
+    with pytest.raises(config_lib.ConfigError, match="baseline.heads"):
+        config_lib.load_config(None, ["model.policy=vint_clip", "model.baseline.dim=30"])
     cfg = config_lib.load_config(None, list(baselines.SMALL_OVERRIDES) + ["model.policy=lelan"])
     assert baselines.width(cfg.model) == 128
     assert baselines.width(config_lib.load_config(None, ["model.policy=vint_clip"]).model) == 512

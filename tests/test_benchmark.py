@@ -39,9 +39,9 @@ def test_plan_jobs_ids_overrides_and_the_shared_urbannav_job(tmp_path):
         assert (c.train.steps, c.train.eval_every, c.train.controls, c.eval.baselines) == (10, 10, (), ())
         assert c.model.fusion == "film" and c.model.attn_dim == 128  # configs/small.yaml underneath
     vint = plan.job("vint_clip-s2").cfg.model
-    assert (vint.policy, vint.baseline_dim, vint.baseline_layers) == ("vint_clip", 128, 2)  # SMALL_OVERRIDES
-    assert plan.job("lelan-s0").cfg.model.lelan_channels == 64
-    assert plan.job("urbannav-s0").cfg.model.baseline_dim == 0  # sizes only for the baselines
+    assert (vint.policy, vint.baseline.dim, vint.baseline.layers) == ("vint_clip", 128, 2)  # SMALL_OVERRIDES
+    assert plan.job("lelan-s0").cfg.model.baseline.lelan_channels == 64
+    assert plan.job("urbannav-s0").cfg.model.baseline.dim == 0  # sizes only for the baselines
     assert plan.job("text_blind-s0").cfg.train.text_blind
     flags = {v: (plan.job(f"{v}-s0").cfg.model.film, plan.job(f"{v}-s0").cfg.model.hallucination)
              for v in ("ablate-no_hallucination", "ablate-no_film", "ablate-neither")}
@@ -289,8 +289,9 @@ SYNTH = ["synth.train_cities=2", "synth.walks_per_city=3", "synth.test_seen_walk
          "synth.test_unseen_cities=1", "synth.test_unseen_walks_per_city=2", "synth.duration_s=60",
          "synth.city_blocks=3", "synth.d_v=24", "synth.d_t=16"]
 TINY = ["model.attn_dim=16", "model.num_layers=1", "model.num_heads=2", "model.decoder_dims=16,8",
-        "model.baseline_dim=16", "model.baseline_layers=1", "model.baseline_heads=2", "model.lelan_channels=16",
-        "model.lelan_blocks=1", "train.batch_size=8", "train.log_every=2", "eval.batch_size=32",
+        "model.baseline.dim=16", "model.baseline.layers=1", "model.baseline.heads=2",
+        "model.baseline.lelan_channels=16", "model.baseline.lelan_blocks=1",
+        "train.batch_size=8", "train.log_every=2", "eval.batch_size=32",
         "eval.samples_per_goal=1", "optim.lr=1e-3", "optim.warmup_steps=0"]
 
 

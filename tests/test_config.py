@@ -1,8 +1,10 @@
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from urbannav_jax import config as config_lib
 
@@ -88,3 +90,24 @@ def test_help_lists_every_key_without_importing_jax():
     for key, _, _ in config_lib.flat_items(config_lib.Config()):
         assert f"  {key} " in out
     assert "HEAVY []" in out
+
+
+def test_the_baselines_sizes_have_a_section_and_their_old_keys_still_load(tmp_path):
+    """``model.baseline.*`` holds what only the baselines read; a config or run directory written
+    with the old flat keys (``model.baseline_dim`` ...) loads to the same config."""
+    new = config_lib.load_config(None, ["model.policy=nomad_clip", "model.baseline.dim=64",
+                                        "model.baseline.unet_dims=16,32"])
+    old = config_lib.load_config(None, ["model.policy=nomad_clip", "model.baseline_dim=64", "model.unet_dims=16,32"])
+    assert new == old and new.model.baseline.dim == 64 and new.model.baseline.unet_dims == (16, 32)
+    saved = config_lib.to_dict(new)
+    moved = saved["model"].pop("baseline")
+    saved["model"].update({"baseline_dim": moved["dim"], "unet_dims": moved["unet_dims"], "lelan_blocks": 3})
+    run_yaml = tmp_path / "config.yaml"
+    run_yaml.write_text(yaml.safe_dump(saved))
+    restored = config_lib.load_config(run_yaml)
+    assert restored.model.baseline == dataclasses.replace(new.model.baseline, lelan_blocks=3)
+    assert "model.baseline.dim" in {k for k, _, _ in config_lib.flat_items(restored)}
+    both = tmp_path / "both.yaml"
+    both.write_text("model:\n  baseline_dim: 64\n  baseline:\n    dim: 32\n")
+    with pytest.raises(config_lib.ConfigError, match="both.yaml: model.baseline_dim is the old name of model.baseline"):
+        config_lib.load_config(both)

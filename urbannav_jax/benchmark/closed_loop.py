@@ -4,7 +4,7 @@ The episodes are ``sim.episodes.episode_set(synth, split, condition, K, seed=0)`
 and condition, the drivers and scores the sim's own (``sim.cli.evaluate`` / ``load_policy``,
 ``sim.scoring``), each policy stopping after the drive-on steps calibrated on its own training walks
 (``sim.arrival``). The baselines drive like UrbanNav: ``RunPolicy`` calls ``policy.forward``, which
-dispatches on ``model.policy`` (NoMaD samples its diffusion chain from ``model.sample_seed``).
+dispatches on ``model.policy`` (NoMaD samples its diffusion chain from ``model.baseline.sample_seed``).
 Each method's episode results are cached in ``OUT/closed_loop/<job id>.json`` (the oracle's in
 ``oracle.json``), keyed by what they depend on (the params' SHA-256, K, the sim and synth
 settings), so a rerun redoes none of them.

@@ -64,11 +64,34 @@ def _suggest(name: str, options: typing.Iterable[str]) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
+def _moved_keys(cls: type, updates: dict[str, Any], source: str, prefix: str) -> dict[str, Any]:
+    """``updates`` with the keys a section has moved (its ``LEGACY_KEYS``: old name -> dotted new
+    path within the section) put where they are now, so older configs and run directories load."""
+    legacy = getattr(cls, "LEGACY_KEYS", {})
+    if not any(k in legacy for k in updates):
+        return updates
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in updates.items() if k not in legacy}
+    for name, value in updates.items():
+        if name not in legacy:
+            continue
+        *parents, leaf = legacy[name].split(".")
+        node = out
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                break
+        if not isinstance(node, dict) or leaf in node:
+            raise ConfigError(f"{source}: {prefix}{name} is the old name of {prefix}{legacy[name]}; set one of them")
+        node[leaf] = value
+    return out
+
+
 def _apply(cfg: Any, updates: dict[str, Any], source: str, prefix: str = "",
            sources: dict[str, str] | None = None) -> Any:
     """Return ``cfg`` with a nested mapping of updates applied, validating every key."""
     if not isinstance(updates, dict):
         raise ConfigError(f"{source}: section {prefix.rstrip('.') or '<top>'} must be a mapping")
+    updates = _moved_keys(type(cfg), updates, source, prefix)
     fields, hints, changes = _fields(type(cfg)), _hints(type(cfg)), {}
     for name, value in updates.items():
         key = f"{prefix}{name}"

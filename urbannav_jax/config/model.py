@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import dataclass, field
+from typing import ClassVar, Literal
 
 from urbannav_jax.config.fields import (
     NON_NEGATIVE,
@@ -18,6 +18,27 @@ from urbannav_jax.config.fields import (
 EVEN_WIDTH = Rule(lambda v: v >= 4 and v % 2 == 0, "an even width >= 4")
 ODD_KERNEL = Rule(lambda v: v > 0 and v % 2 == 1, "an odd kernel size > 0")
 GROUPS_OF_16 = Rule(lambda v: v >= 16 and v % 16 == 0, "a multiple of 16 (GroupNorm of 16 channels)")
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """The sizes of the paper's adapted baselines (``model.policy=vint_clip | nomad_clip | lelan``;
+    docs/REFERENCE.md, "Baselines"), read by them only. Defaults: the published sizes."""
+
+    # token width E; 0 = the published one (ViNT 512, NoMaD 256, LeLaN 256)
+    dim: int = knob(0, non_negative("0 = the baseline's published width"))
+    layers: int = knob(4, POSITIVE)
+    heads: int = knob(4, POSITIVE)
+    ff_factor: int = knob(4, POSITIVE)
+    unet_dims: tuple[int, ...] = (64, 128, 256)  # nomad_clip: ConditionalUnet1D down_dims
+    unet_step_embed: int = knob(256, EVEN_WIDTH)  # nomad_clip: diffusion-step embedding width
+    # nomad_clip: conv kernel (ConditionalUnet1D's default, which NoMaD keeps)
+    unet_kernel: int = knob(3, ODD_KERNEL)
+    diffusion_steps: int = knob(10, POSITIVE)  # nomad_clip: DDPM steps, training and sampling
+    goal_mask_prob: float = knob(0.5, UNIT_CLOSED)  # nomad_clip: per-sample goal masking in training
+    sample_seed: int = 0  # nomad_clip: the evaluation noise, so predictions are deterministic
+    lelan_channels: int = knob(128, GROUPS_OF_16)  # lelan: FiLM block width
+    lelan_blocks: int = knob(8, POSITIVE)  # lelan: FiLM residual blocks
 
 
 @dataclass(frozen=True)
@@ -62,22 +83,21 @@ class ModelConfig:
     # cross_attention: False feeds every layer the original text and obs, as the authors' loop
     # does (only the last layer reaches the output); True chains the layers
     cross_attention_chained: bool = True
-    # The paper's adapted baselines (docs/REFERENCE.md, "Baselines"; models/baselines.py); the
-    # keys below are read by them only, and urbannav ignores them. Defaults: the published sizes.
+    # The paper's adapted baselines (docs/REFERENCE.md, "Baselines"; models/baselines.py): which
+    # model runs ("urbannav" is this policy), and in ``baseline`` the sizes only they read
     policy: Literal["urbannav", "vint_clip", "nomad_clip", "lelan"] = "urbannav"
-    # token width E; 0 = published (ViNT 512, NoMaD 256, LeLaN 256)
-    baseline_dim: int = knob(0, non_negative("0 = the baseline's published width"))
-    baseline_layers: int = knob(4, POSITIVE)
-    baseline_heads: int = knob(4, POSITIVE)
-    baseline_ff_factor: int = knob(4, POSITIVE)
-    unet_dims: tuple[int, ...] = (64, 128, 256)  # nomad_clip: ConditionalUnet1D down_dims
-    unet_step_embed: int = knob(256, EVEN_WIDTH)  # nomad_clip: diffusion-step embedding width
-    unet_kernel: int = knob(3, ODD_KERNEL)  # nomad_clip: conv kernel (ConditionalUnet1D's default, which NoMaD keeps)
-    diffusion_steps: int = knob(10, POSITIVE)  # nomad_clip: DDPM steps, training and sampling
-    goal_mask_prob: float = knob(0.5, UNIT_CLOSED)  # nomad_clip: per-sample goal masking in training
-    sample_seed: int = 0  # nomad_clip: the evaluation noise, so predictions are deterministic
-    lelan_channels: int = knob(128, GROUPS_OF_16)  # lelan: FiLM block width
-    lelan_blocks: int = knob(8, POSITIVE)  # lelan: FiLM residual blocks
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
+
+    # Where these keys stood before they had a section (``model.baseline_dim`` and so on): configs
+    # and run directories written then load as before (config/loading.py moves them).
+    LEGACY_KEYS: ClassVar[dict[str, str]] = {
+        "baseline_dim": "baseline.dim", "baseline_layers": "baseline.layers", "baseline_heads": "baseline.heads",
+        "baseline_ff_factor": "baseline.ff_factor", "unet_dims": "baseline.unet_dims",
+        "unet_step_embed": "baseline.unet_step_embed", "unet_kernel": "baseline.unet_kernel",
+        "diffusion_steps": "baseline.diffusion_steps", "goal_mask_prob": "baseline.goal_mask_prob",
+        "sample_seed": "baseline.sample_seed", "lelan_channels": "baseline.lelan_channels",
+        "lelan_blocks": "baseline.lelan_blocks",
+    }
 
 
 # vint.yaml obs_encoding_size; nomad.yaml and lelan.yaml encoding_size
@@ -85,5 +105,5 @@ PUBLISHED_BASELINE_WIDTH = {"vint_clip": 512, "nomad_clip": 256, "lelan": 256}
 
 
 def baseline_width(m: ModelConfig) -> int:
-    """The token width E of a baseline policy: ``model.baseline_dim``, or its published width."""
-    return m.baseline_dim or PUBLISHED_BASELINE_WIDTH[m.policy]
+    """The token width E of a baseline policy: ``model.baseline.dim``, or its published width."""
+    return m.baseline.dim or PUBLISHED_BASELINE_WIDTH[m.policy]

@@ -104,16 +104,17 @@ def _check_model(m: ModelConfig, sources: dict[str, str], fail: Fail) -> None:
         fail("model.waypoint_modes", f"model.waypoint_modes={m.waypoint_modes}: several paths are an option of "
              f"the UrbanNav policy, not of model.policy={m.policy!r}; expected 1")
     if m.policy != "urbannav":
-        if baseline_width(m) % m.baseline_heads:
-            fail("model.baseline_dim" if "model.baseline_dim" in sources else "model.baseline_heads",
+        b = m.baseline
+        if baseline_width(m) % b.heads:
+            fail("model.baseline.dim" if "model.baseline.dim" in sources else "model.baseline.heads",
                  f"model.policy={m.policy!r}: token width {baseline_width(m)} is not divisible by "
-                 f"model.baseline_heads={m.baseline_heads}")
+                 f"model.baseline.heads={b.heads}")
         if baseline_width(m) < 16:
-            fail("model.baseline_dim", f"model.baseline_dim={m.baseline_dim}: expected >= 16 (the heads are E/4 "
+            fail("model.baseline.dim", f"model.baseline.dim={b.dim}: expected >= 16 (the heads are E/4 "
                  "and E/16 wide)")
-        if not m.unet_dims or any(w < 8 or w % 8 for w in m.unet_dims):
-            fail("model.unet_dims", f"model.unet_dims={list(m.unet_dims)!r}: expected widths that are multiples "
-                 "of 8 (GroupNorm of 8 groups)")
+        if not b.unet_dims or any(w < 8 or w % 8 for w in b.unet_dims):
+            fail("model.baseline.unet_dims", f"model.baseline.unet_dims={list(b.unet_dims)!r}: expected widths "
+                 "that are multiples of 8 (GroupNorm of 8 groups)")
     # The authors' CNN groups 16 channels per GroupNorm: every width of it must be a multiple.
     for key, widths in (("model.image_channels", (m.image_channels,)), ("model.image_widths", m.image_widths)):
         if not widths or any(w < 16 or w % 16 for w in widths):

@@ -8,9 +8,9 @@ baseline, unit headings from ViNT only (its ``learn_angle`` pair; ``model.orient
 switches it), no hallucinated features (none of them has that head, so ``loss.w_hall`` does
 nothing), and, for NoMaD in train mode, the predicted and true diffusion noise.
 
-Sizes: ``model.baseline_dim`` (0 = the published width of each: ViNT 512, NoMaD 256, LeLaN 256),
-``baseline_layers`` / ``baseline_heads`` / ``baseline_ff_factor`` (published 4 / 4 / 4 for all
-three), NoMaD's ``unet_dims`` (64, 128, 256), ``unet_step_embed`` (256), ``unet_kernel`` (3),
+Sizes, in the ``model.baseline`` section: ``dim`` (0 = the published width of each: ViNT 512, NoMaD
+256, LeLaN 256), ``layers`` / ``heads`` / ``ff_factor`` (published 4 / 4 / 4 for all three),
+NoMaD's ``unet_dims`` (64, 128, 256), ``unet_step_embed`` (256), ``unet_kernel`` (3),
 ``diffusion_steps`` (10), ``goal_mask_prob`` (0.5), LeLaN's ``lelan_channels`` (128) and
 ``lelan_blocks`` (8). ``SMALL_OVERRIDES`` is the scaled-down size used beside configs/small.yaml.
 Shared keys keep their meaning: ``model.dropout`` (every encoder layer), ``model.dtype``
@@ -33,9 +33,9 @@ BASELINES = ("vint_clip", "nomad_clip", "lelan")
 PUBLISHED_WIDTH = PUBLISHED_BASELINE_WIDTH
 # Beside configs/small.yaml (attn_dim 128, 2 layers, 4 heads): the same width and depth for the
 # three encoders, NoMaD's U-Net at half its widths, LeLaN's FiLM at half its channels and blocks.
-SMALL_OVERRIDES = ("model.baseline_dim=128", "model.baseline_layers=2", "model.baseline_heads=4",
-                   "model.unet_dims=32,64,128", "model.unet_step_embed=64", "model.lelan_channels=64",
-                   "model.lelan_blocks=4")
+SMALL_OVERRIDES = ("model.baseline.dim=128", "model.baseline.layers=2", "model.baseline.heads=4",
+                   "model.baseline.unet_dims=32,64,128", "model.baseline.unet_step_embed=64",
+                   "model.baseline.lelan_channels=64", "model.baseline.lelan_blocks=4")
 
 
 def is_baseline(cfg: ModelConfig) -> bool:
@@ -51,16 +51,17 @@ def _dtype(cfg: ModelConfig) -> Any:
 
 
 def make_module(cfg: ModelConfig, pred: int):
-    common = dict(width=width(cfg), num_layers=cfg.baseline_layers, num_heads=cfg.baseline_heads,
-                  ff_factor=cfg.baseline_ff_factor, pred=pred, dropout=cfg.dropout, dtype=_dtype(cfg))
+    b = cfg.baseline
+    common = dict(width=width(cfg), num_layers=b.layers, num_heads=b.heads, ff_factor=b.ff_factor, pred=pred,
+                  dropout=cfg.dropout, dtype=_dtype(cfg))
     if cfg.policy == "vint_clip":
         return vint.ViNTPolicy(learn_angle=cfg.orientation_head, **common)
     if cfg.policy == "nomad_clip":
-        return nomad.NoMaDPolicy(unet_dims=tuple(cfg.unet_dims), step_embed_dim=cfg.unet_step_embed,
-                                 kernel_size=cfg.unet_kernel, diffusion_steps=cfg.diffusion_steps,
-                                 goal_mask_prob=cfg.goal_mask_prob, **common)
+        return nomad.NoMaDPolicy(unet_dims=tuple(b.unet_dims), step_embed_dim=b.unet_step_embed,
+                                 kernel_size=b.unet_kernel, diffusion_steps=b.diffusion_steps,
+                                 goal_mask_prob=b.goal_mask_prob, **common)
     if cfg.policy == "lelan":
-        return lelan.LeLaNPolicy(channels=cfg.lelan_channels, num_blocks=cfg.lelan_blocks, **common)
+        return lelan.LeLaNPolicy(channels=b.lelan_channels, num_blocks=b.lelan_blocks, **common)
     raise ValueError(f"model.policy: expected urbannav or one of {', '.join(BASELINES)}, got {cfg.policy!r}")
 
 
@@ -85,7 +86,7 @@ def horizon(variables: dict[str, Any], cfg: ModelConfig) -> int:
 def forward(variables: dict[str, Any], obs: jax.Array, text: jax.Array, cfg: ModelConfig, *, train: bool,
             rng: jax.Array | None, waypoints: jax.Array | None = None):
     """The baseline on bare arrays -> ``Outputs``. NoMaD in train mode needs the GT
-    ``waypoints`` (its targets) and ``rng``; in eval mode it samples from ``model.sample_seed``."""
+    ``waypoints`` (its targets) and ``rng``; in eval mode it samples from ``model.baseline.sample_seed``."""
     batch_stats = variables.get("batch_stats", {})
     module = make_module(cfg, horizon(variables, cfg))
     rngs = {}
@@ -105,7 +106,7 @@ def forward(variables: dict[str, Any], obs: jax.Array, text: jax.Array, cfg: Mod
         elif train:
             out = module.apply(bound, obs, text, waypoints, rngs=rngs)
         else:
-            out = nomad.sample(module, bound, obs, text, jax.random.key(cfg.sample_seed))
+            out = nomad.sample(module, bound, obs, text, jax.random.key(cfg.baseline.sample_seed))
     except (flax.errors.ScopeParamShapeError, flax.errors.ScopeParamNotFoundError) as e:
         raise ValueError(f"these variables do not fit the batch or model config (obs {tuple(obs.shape)}, "
                          f"text {tuple(text.shape)}, policy={cfg.policy!r}): {e}") from None

@@ -53,7 +53,7 @@ def squaredcos_schedule(num_steps: int) -> Schedule:
     """``squaredcos_cap_v2``: beta_i = min(1 - abar((i+1)/T) / abar(i/T), 0.999) with
     abar(t) = cos((t + s) / (1 + s) * pi / 2)^2, computed in float64 as diffusers does."""
     if num_steps < 1:
-        raise ValueError(f"model.diffusion_steps: expected >= 1, got {num_steps}")
+        raise ValueError(f"model.baseline.diffusion_steps: expected >= 1, got {num_steps}")
 
     def abar(t: np.ndarray) -> np.ndarray:
         return np.cos((t + COSINE_OFFSET) / (1 + COSINE_OFFSET) * math.pi / 2) ** 2
@@ -196,8 +196,8 @@ class ConditionalUnet1D(nn.Module):
     def __call__(self, x_BxTxD: jax.Array, t_B: jax.Array, global_cond_BxG: jax.Array) -> jax.Array:
         levels = len(self.down_dims)
         if x_BxTxD.shape[1] % 2 ** (levels - 1):
-            raise ValueError(f"model.unet_dims: {levels} levels halve the horizon {levels - 1} times, so it must be "
-                             f"a multiple of {2 ** (levels - 1)}; got horizon {x_BxTxD.shape[1]}")
+            raise ValueError(f"model.baseline.unet_dims: {levels} levels halve the horizon {levels - 1} times, so it "
+                             f"must be a multiple of {2 ** (levels - 1)}; got horizon {x_BxTxD.shape[1]}")
         dsed = self.step_embed_dim
         step = sinusoidal_step_embedding(t_B, dsed)
         step = layers.Linear(4 * dsed, name="step_encoder_0")(step)

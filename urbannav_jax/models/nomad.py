@@ -16,7 +16,7 @@ arrival logit, with no gradient from samples whose goal is masked (NoMaD's dista
 them too). In train mode the model returns the predicted and the true noise for the diffusion
 loss, and as its waypoints the one-step estimate x_0(x_t, eps) under ``stop_gradient`` (so the
 waypoint terms are logged but train nothing); in eval mode it samples the full chain from a
-noise drawn from ``model.sample_seed``, so evaluation is deterministic.
+noise drawn from ``model.baseline.sample_seed``, so evaluation is deterministic.
 """
 
 from __future__ import annotations

@@ -101,10 +101,11 @@ def format_summary(cfg: config_lib.Config, widths: FeatureWidths, variables: dic
     if m.policy == "urbannav":
         head = f"model.fusion={m.fusion}  attn_dim {m.attn_dim}  layers {m.num_layers}  heads {m.num_heads}  "
     else:  # the paper's baselines (models/baselines.py): their own size keys
-        head = (f"model.policy={m.policy}  width {config_lib.baseline_width(m)}  layers {m.baseline_layers}  "
-                f"heads {m.baseline_heads}  ")
-        head += {"nomad_clip": f"unet_dims {list(m.unet_dims)}  ",
-                 "lelan": f"FiLM {m.lelan_blocks} x {m.lelan_channels}  "}.get(m.policy, "")
+        b = m.baseline
+        head = (f"model.policy={m.policy}  width {config_lib.baseline_width(m)}  layers {b.layers}  "
+                f"heads {b.heads}  ")
+        head += {"nomad_clip": f"unet_dims {list(b.unet_dims)}  ",
+                 "lelan": f"FiLM {b.lelan_blocks} x {b.lelan_channels}  "}.get(m.policy, "")
     lines = [head + f"context {cfg.sampler.context}  pred {cfg.sampler.pred}",
              f"feature widths D_v {widths.d_v}, D_t {widths.d_t}: from {widths.source}", ""]
     rows = module_rows(params, max_depth)
