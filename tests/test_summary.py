@@ -18,7 +18,7 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 def test_official_config_uses_the_official_widths_and_lists_modules():
     cfg = config_lib.load_config(CONFIGS / "official.yaml")
     text, total = summary.summarize(cfg, max_depth=2)
-    assert total == 66_970_145  # the film model at official dims (README table)
+    assert total == 66_970_145  # the film model at official dims (docs/configuration.md's table)
     assert "official widths" in text and "D_v 1024, D_t 512" in text
     lines = text.splitlines()
     assert any(line.split()[:2] == ["encoder", "50,384,896"] for line in lines)

@@ -142,7 +142,7 @@ def count_train_trajectories(cfg: config_lib.Config) -> int:
         total = cfg.synth.train_cities * cfg.synth.walks_per_city
     else:
         raise BenchmarkError(f"{manifest}: no feature store, so the data-scaling subsets cannot be sized; build "
-                             "it first (README, 'Training on the real UrbanNav data')")
+                             "it first (`urbannav extract`; docs/real-data.md)")
     return int(total * (1.0 - cfg.data.val_fraction))
 
 

@@ -51,7 +51,7 @@ def ensure_data(cfg: Config) -> Path:
         if not (root / split / "manifest.json").is_file():
             raise MissingStoreError(
                 f"{root / split}: no feature store (manifest.json missing). Build it with "
-                "`python -m urbannav_jax.extract` (see README, 'Training on the real UrbanNav data')."
+                "`urbannav extract` (see docs/real-data.md)."
             )
     return root
 
