@@ -9,7 +9,8 @@ import pytest
 from random_store import make_random_store
 
 from urbannav_jax.config import ConfigError, SamplerConfig, load_config
-from urbannav_jax.data.pipeline import RECORDED_INDEX, RecordedSamples, train_dataset
+from urbannav_jax.data.pipeline import train_dataset
+from urbannav_jax.data.recorded import RECORDED_INDEX, RecordedSamples
 from urbannav_jax.data.store import StoreError
 from urbannav_jax.sim.dagger import RETURN_M, WalkerWay, label
 

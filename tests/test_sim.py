@@ -464,7 +464,7 @@ def test_the_decisions_table_scores_the_turns():
 def test_recorded_states_carry_what_the_policy_saw_and_the_walkers_way(tiny_run, tmp_path):
     from random_store import make_random_store
 
-    from urbannav_jax.data.pipeline import RecordedSamples
+    from urbannav_jax.data.recorded import RecordedSamples
     from urbannav_jax.run_files import RunDir
     from urbannav_jax.sim import dagger
 

@@ -33,6 +33,7 @@ from urbannav_jax import atomic
 from urbannav_jax.config import DataConfig, SamplerConfig
 from urbannav_jax.data.batch import SAMPLE_FIELDS, Batch
 from urbannav_jax.data.frames import FrameSource, frame_source
+from urbannav_jax.data.recorded import NoisyPast, RecordedSamples
 from urbannav_jax.data.sampling import (
     SampleSpecs,
     build_samples,
@@ -148,85 +149,6 @@ class Collate:
         image = np.stack([e["image"] for e in elements]) if "image" in elements[0] else None
         return Batch(**fields, weight=np.ones(len(elements), np.float32),
                      index=np.array([e["index"] for e in elements], np.int64), image=image)
-
-
-RECORDED_INDEX = -2  # Batch.index of a recorded sample (-1 is padding)
-# The synth keys the recorded samples' cities, features and noise depend on (not the walk counts).
-RECORDED_SYNTH_KEYS = ("seed", "train_cities", "d_v", "d_t", "city_blocks", "landmark_spacing",
-                       "pedestrians_per_block", "feature_noise", "text_noise")
-
-
-class RecordedSamples(grain.sources.RandomAccessDataSource):
-    """Whole samples recorded elsewhere (a policy's own closed-loop states, ``sim.dagger``), held
-    in memory: element i = row i as a sample dict with ``index = RECORDED_INDEX``.
-
-    ``open`` checks the file against the training config before any work starts: every field of
-    ``batch.SAMPLE_FIELDS`` with the store's widths and the sampler's context and horizon, and, for
-    the embedded benchmark, the synth config its cities and encoders came from."""
-
-    def __init__(self, path: Path, arrays: dict[str, np.ndarray]):
-        self.path, self.arrays = path, arrays
-
-    @staticmethod
-    def open(path: str | os.PathLike, store: FeatureStore, cfg: SamplerConfig, synth: dict | None) -> RecordedSamples:
-        path = Path(path)
-        where = f"train.dagger_samples={path}"
-        if not path.is_file():
-            raise StoreError(f"{where}: no such file; expected the .npz of urbannav dagger")
-        try:
-            with np.load(path, allow_pickle=False) as f:
-                arrays = {k: f[k] for k in f.files}
-        except (OSError, ValueError, zipfile.BadZipFile) as e:
-            raise StoreError(f"{where}: not a readable .npz ({e})") from e
-        try:
-            meta = json.loads(str(arrays.pop("meta")))
-        except (KeyError, json.JSONDecodeError) as e:
-            raise StoreError(f"{where}: field 'meta': expected the recorder's JSON metadata") from e
-        if synth is not None:
-            ours = json.loads(json.dumps({k: synth[k] for k in RECORDED_SYNTH_KEYS}))
-            theirs = meta.get("synth") or {}
-            differ = [k for k in RECORDED_SYNTH_KEYS if theirs.get(k) != ours[k]]
-            if differ:
-                raise StoreError(f"{path}: field 'meta.synth': recorded in other cities or with other encoders "
-                                 f"({', '.join(f'{k}={theirs.get(k)!r}' for k in differ)}); expected this "
-                                 f"config's {', '.join(f'synth.{k}={ours[k]!r}' for k in differ)}")
-        t, h, d_v, d_t = cfg.context, cfg.pred, store.d_v, store.d_t
-        n = len(arrays["obs"]) if "obs" in arrays else 0
-        want = {"obs": (n, t, d_v), "future": (n, h, d_v), "text": (n, d_t), "past": (n, t, 2),
-                "waypoints": (n, h, 2), "arrived": (n,), "goal": (n, 2), "step_scale": (n,)}
-        for key, shape in want.items():
-            got = arrays.get(key)
-            if got is None or got.shape != shape or not np.issubdtype(got.dtype, np.floating):
-                raise StoreError(f"{path}: field {key!r}: expected float {shape} (context {t}, pred {h}, "
-                                 f"d_v {d_v}, d_t {d_t}), got {None if got is None else (got.dtype.name, got.shape)}")
-            if not np.isfinite(got).all():
-                raise StoreError(f"{path}: field {key!r}: expected finite values")
-        if n == 0:
-            raise StoreError(f"{path}: field 'obs': expected at least one sample, got none")
-        half = ("obs", "future", "text")  # the store's dtypes, so a batch's dtypes never depend on the mix
-        return RecordedSamples(path, {k: arrays[k].astype(np.float16 if k in half else np.float32) for k in want})
-
-    def __len__(self) -> int:
-        return int(self.arrays["obs"].shape[0])
-
-    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
-        return {**{k: v[i] for k, v in self.arrays.items()}, "index": np.int64(RECORDED_INDEX)}
-
-    def __repr__(self) -> str:
-        return f"RecordedSamples({str(self.path)!r}, samples={len(self)})"
-
-
-class NoisyPast(grain.transforms.RandomMap):
-    """The sampler's input noise on a recorded sample's past poses, as ``build_sample`` adds it."""
-
-    def __init__(self, cfg: SamplerConfig):
-        self.noise = float(cfg.input_noise)
-
-    def random_map(self, sample: dict[str, np.ndarray], rng: np.random.Generator) -> dict[str, np.ndarray]:
-        if self.noise > 0:
-            sample = {**sample, "past": (sample["past"] + rng.normal(0.0, self.noise, sample["past"].shape))
-                      .astype(np.float32)}
-        return sample
 
 
 # One prefetch thread: it overlaps sampling with the train step, while more threads only fight

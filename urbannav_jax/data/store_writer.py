@@ -32,7 +32,6 @@ from urbannav_jax.data.store_format import (
     valid_prefix_len,
 )
 
-
 TEXT_CHUNK = 4096  # unique strings per text_features(...) call
 
 

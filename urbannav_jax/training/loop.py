@@ -21,6 +21,7 @@ import numpy as np
 
 from urbannav_jax.config import Config, profile_window
 from urbannav_jax.data import pipeline
+from urbannav_jax.data.recorded import RecordedSamples
 from urbannav_jax.data.store import FeatureStore
 from urbannav_jax.evaluation import scoring
 from urbannav_jax.evaluation.predictions import policy_predictor
@@ -63,7 +64,7 @@ class Datasets:
     train_trajectories: np.ndarray
     val_trajectories: np.ndarray
     eval_stores: scoring.EvalStores
-    recorded: pipeline.RecordedSamples | None = None  # train.dagger_samples
+    recorded: RecordedSamples | None = None  # train.dagger_samples
 
 
 def open_datasets(cfg: Config) -> Datasets:
@@ -77,7 +78,7 @@ def open_datasets(cfg: Config) -> Datasets:
     recorded = None
     if cfg.train.dagger_samples:
         synth = dataclasses.asdict(cfg.synth) if cfg.data.dataset == "urbannav_synth" else None
-        recorded = pipeline.RecordedSamples.open(cfg.train.dagger_samples, train, cfg.sampler, synth)
+        recorded = RecordedSamples.open(cfg.train.dagger_samples, train, cfg.sampler, synth)
     return Datasets(train, train_traj, val_traj, scoring.open_eval_stores(cfg), recorded)
 
 
