@@ -370,7 +370,7 @@ def _copy_dataset(data_root: Path, tmp_path: Path) -> Path:
 def test_train_on_a_missing_store(capsys, monkeypatch, tmp_path):
     root = tmp_path / "data" / "nowhere"
     expect_error(capsys, monkeypatch, _train_argv(root, tmp_path / "runs"), str(root / "train"),
-                 "no feature store", "urbannav_jax.extract")
+                 "no feature store", "`urbannav extract`", "docs/real-data.md")
 
 
 @family("stores")
