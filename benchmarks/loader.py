@@ -5,7 +5,7 @@ whole loop (loader + host->device + step) as training runs it.
     python benchmarks/loader.py --store data/urbannav_synth/train --dims small --batch 64
     python benchmarks/loader.py --batch 16 --precision bf16 --workers 0 2 --json /tmp/loader.json
     python benchmarks/loader.py --store data/urbannav_synth/train --fusion film --dims main --batch 64 \
-        --precision f32 --per-sample                # the main job's loader beside the per-sample build
+        --precision f32 --per-element        # the main job's loader beside Grain's per-element composition
 
 The loader is ``pipeline.train_dataset`` (the training program's), timed alone over ``--steps``
 batches; the step is ``benchmarks/train_step.py``'s (the compiled training step, fed a device
@@ -38,6 +38,7 @@ from urbannav_jax import (
 )
 from urbannav_jax.config import SamplerConfig  # noqa: E402
 from urbannav_jax.data import pipeline, sampling  # noqa: E402
+from urbannav_jax.data.batch import Batch  # noqa: E402
 from urbannav_jax.data.store import FeatureStore, Target  # noqa: E402
 from urbannav_jax.data.store_writer import StoreWriter  # noqa: E402
 
@@ -59,28 +60,28 @@ def make_random_store(path: Path, n_traj: int, frames: int, d_v: int, d_t: int, 
         w.finish(text_features=lambda s: rng.normal(size=(len(s), d_t)))
 
 
-class _PerSample(pipeline.grain.transforms.RandomMap):
-    """The composition before ``sampling.build_samples``: each sample's arrays built alone in
-    Grain's per-element map (the same draws, in the same order), then stacked."""
+class _PerElementDraws(pipeline.grain.transforms.RandomMap):
+    """The composition ``pipeline.TrainBatches`` replaced: each sample's draws made alone in Grain's
+    per-element map (its RNG keyed by the element), the arrays then built a batch at a time."""
 
     def __init__(self, store, cfg):
-        self.draws = pipeline.SampleGoal(store, cfg)
         self.store, self.cfg = store, cfg
 
     def random_map(self, goal, rng):
-        drawn = self.draws.random_map(goal, rng)
-        noise = drawn["noise"]
-        one = sampling.build_samples(self.store, sampling.specs_of([drawn["spec"]]),
-                                     None if noise is None else noise[None], self.cfg)
-        return {**{k: v[0] for k, v in one.items()}, "index": drawn["index"]}
+        spec = sampling.draw_spec(self.store, int(goal), rng, self.cfg)
+        return {"spec": spec, "noise": sampling.input_noise(rng, self.cfg), "index": np.int64(goal)}
 
 
-def per_sample_dataset(store, cfg, batch: int):
-    def stack(samples):
-        return {k: np.stack([s[k] for s in samples]) for k in samples[0]}
+def per_element_dataset(store, cfg, batch: int):
+    def collate(elements):
+        noise = [e["noise"] for e in elements]
+        fields = sampling.build_samples(store, sampling.specs_of([e["spec"] for e in elements]),
+                                        None if noise[0] is None else np.stack(noise), cfg)
+        return Batch(**fields, weight=np.ones(len(elements), np.float32),
+                     index=np.array([e["index"] for e in elements], np.int64), image=None)
 
     ds = (pipeline.grain.MapDataset.source(pipeline.GoalSource(store, cfg)).shuffle(seed=0).repeat(None)
-          .random_map(_PerSample(store, cfg), seed=1).batch(batch, drop_remainder=True, batch_fn=stack))
+          .random_map(_PerElementDraws(store, cfg), seed=1).batch(batch, drop_remainder=True, batch_fn=collate))
     return ds.to_iter_dataset(pipeline.DEFAULT_READ_OPTIONS)
 
 
@@ -115,8 +116,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--loader-steps", type=int, default=200, help="batches per loader-only window")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--target", type=float, default=20.0, help="required loader / step ratio")
-    ap.add_argument("--per-sample", action="store_true",
-                    help="also time the per-sample composition build_samples replaced, alternated with the loader")
+    ap.add_argument("--per-element", action="store_true",
+                    help="also time Grain's per-element composition, which TrainBatches replaced, alone and "
+                         "feeding the step, alternated with the loader")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
 
@@ -138,16 +140,18 @@ def main(argv: list[str] | None = None) -> None:
             it = iter(pipeline.train_dataset(store, sampler, seed=0, batch_size=args.batch, num_workers=workers))
             next(it)  # threads, workers, page cache
             rates = {"loader": [], "step": [], "loop": []}
-            reference = iter(per_sample_dataset(store, sampler, args.batch)) if args.per_sample else None
+            reference = iter(per_element_dataset(store, sampler, args.batch)) if args.per_element else None
             if reference is not None:
-                rates["per_sample"] = []
+                rates["per_element"], rates["per_element_loop"] = [], []
                 next(reference)
             for _ in range(args.repeats):  # alternate, so a slow phase hits all of them
                 rates["loader"].append(loader_window(it, args.loader_steps, args.batch))
                 if reference is not None:
-                    rates["per_sample"].append(loader_window(reference, args.loader_steps, args.batch))
+                    rates["per_element"].append(loader_window(reference, args.loader_steps, args.batch))
                 rates["step"].append(args.steps * args.batch / step.window(args.steps))
                 rates["loop"].append(loop_window(it, step, args.steps))
+                if reference is not None:
+                    rates["per_element_loop"].append(loop_window(reference, step, args.steps))
             best = {k: max(v) for k, v in rates.items()}
             row = {"workers": workers, **{f"{k}_samples_s": v for k, v in best.items()},
                    **{f"{k}_samples_s_worst": min(v) for k, v in rates.items()},
@@ -160,10 +164,12 @@ def main(argv: list[str] | None = None) -> None:
     print("| workers | loader samples/s | step samples/s | loop samples/s | loader / step | loop / step |")
     print("|---|---|---|---|---|---|")
     for r in rows:
-        if "per_sample_samples_s" in r:
-            print(f"per-sample reference loader (workers {r['workers']}): {r['per_sample_samples_s']:,.0f} "
-                  f"({r['per_sample_samples_s_worst']:,.0f}) samples/s, this loader "
-                  f"{r['loader_samples_s'] / r['per_sample_samples_s']:.2f}x it")
+        if "per_element_samples_s" in r:
+            print(f"Grain's per-element composition (workers 0): loader {r['per_element_samples_s']:,.0f} "
+                  f"({r['per_element_samples_s_worst']:,.0f}) samples/s, this loader "
+                  f"{r['loader_samples_s'] / r['per_element_samples_s']:.2f}x it; the loop fed by it "
+                  f"{r['per_element_loop_samples_s']:.1f} ({r['per_element_loop_samples_s_worst']:.1f}) samples/s, "
+                  f"this loop {r['loop_samples_s'] / r['per_element_loop_samples_s']:.2f}x it")
         ok = "ok" if r["ratio"] >= args.target else f"BELOW {args.target:g}x"
         print(f"| {r['workers']} | {r['loader_samples_s']:,.0f} ({r['loader_samples_s_worst']:,.0f}) | "
               f"{r['step_samples_s']:.1f} ({r['step_samples_s_worst']:.1f}) | {r['loop_samples_s']:.1f} "

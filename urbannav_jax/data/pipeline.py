@@ -1,9 +1,9 @@
 """Grain pipelines over a feature store: endless training batches and the fixed evaluation set.
 
-Training (``train_dataset``): the usable goals of a store are the Grain source; every element is
-one goal, re-drawn by the authors' sampler (instruction, arrival, start, noise) each time it is
-visited, from an RNG that Grain derives from (seed, element index). The iterator is deterministic
-for a seed and resumes exactly from ``get_state()`` (saved in the orbax checkpoint).
+Training (``train_dataset``): the usable goals of a store, a fresh permutation each epoch; every
+visit re-draws a goal's sample by the authors' sampler (instruction, arrival, start, noise), a
+global batch at a time from an RNG keyed by (seed, batch index) (``TrainBatches``). The iterator
+is deterministic for a seed and resumes exactly from ``get_state()`` (saved in the orbax checkpoint).
 
 Evaluation (``build_eval_set`` / ``ensure_eval_set`` / ``eval_batches``): the sampler's draws are
 made once, stored beside the store as an ``.npz`` named by the seed and a hash of the sampler
@@ -18,9 +18,11 @@ Grain worker; ``Batch.image`` is None otherwise.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
+import sys
 import warnings
 import zipfile
 from collections.abc import Iterator
@@ -33,15 +35,13 @@ from urbannav_jax import atomic
 from urbannav_jax.config import DataConfig, SamplerConfig
 from urbannav_jax.data.batch import SAMPLE_FIELDS, Batch
 from urbannav_jax.data.frames import FrameSource, frame_source
-from urbannav_jax.data.recorded import NoisyPast, RecordedSamples
+from urbannav_jax.data.recorded import RECORDED_INDEX, RecordedSamples
 from urbannav_jax.data.sampling import (
     SampleSpecs,
     build_samples,
     decision_starts,
-    draw_spec,
     draw_specs,
     input_noise,
-    specs_of,
     usable_goals,
 )
 from urbannav_jax.data.store import FeatureStore, StoreError
@@ -100,55 +100,135 @@ def current_frame(frames: FrameSource, spec, cfg: SamplerConfig) -> np.ndarray:
     return frames(spec.traj, spec.start + cfg.context - 1)
 
 
-class SampleGoal(grain.transforms.RandomMap):
-    """goal row -> the draws of one sample (its spec, input noise and goal index), all randomness
-    from Grain's per-element RNG; with a frame source, also its current frame's pixels. The
-    arrays are built a batch at a time (``Collate``), from exactly these draws.
+class TrainBatches(grain.MapDataset):
+    """Endless training batches drawn a global batch at a time: item ``k`` is this process's rows
+    (``process_index * batch_size`` onwards) of global batch ``k`` (``batch_size * process_count``
+    rows), so P processes of B rows read what one process of P * B rows would.
 
-    ``decision_share > 0``: a non-arrival sample of a goal that has decision windows
-    (``decision_starts``) takes its start among them with that probability; the extra draws are
-    made only then, so the default stream is the authors' sampler's, unchanged."""
+    The stream: element ``e`` of epoch ``e // N`` is goal ``perm[e % N]`` of that epoch's own
+    permutation of the N usable goals (a fresh one per epoch); global batch ``k`` holds elements
+    ``k * G ..`` (G rows, fewer when recorded rows are mixed in) and makes its draws from one
+    generator keyed by (seed, k), vectorised over the batch in this order: the recorded rows'
+    places (only with recorded samples), the authors' sampler's draws (``draw_specs``: instruction,
+    arrival, start), the decision draws (only with ``decision_share > 0``), the drawn rows' input
+    noise, the recorded rows' input noise. Only the draws a feature needs are made, so the default
+    stream is the same with or without them.
 
-    def __init__(self, store: FeatureStore, cfg: SamplerConfig, frames: FrameSource | None = None,
-                 decisions: dict[int, np.ndarray] | None = None, decision_share: float = 0.0):
-        self.store, self.cfg, self.frames = store, cfg, frames
+    Why a batch at a time instead of Grain's per-element composition (source -> shuffle -> repeat
+    -> random_map -> batch): its per-element machinery (an index shuffle, an RNG reset and its
+    statistics for every sample) was 3.3 of its 4.2 ms per 64-sample batch here, on the two cores
+    the train step's XLA threads need; the same kind of draws, vectorised, take 0.95 ms
+    (docs/performance.md). Grain still runs the iterator, its prefetch and worker processes, and
+    the checkpointable state (``{"next_index": k}``).
+    """
+
+    def __init__(self, store: FeatureStore, cfg: SamplerConfig, goals: np.ndarray, *, seed: int,
+                 batch_size: int, process_index: int = 0, process_count: int = 1,
+                 frames: FrameSource | None = None, decisions: dict[int, np.ndarray] | None = None,
+                 decision_share: float = 0.0, recorded: RecordedSamples | None = None,
+                 recorded_share: float = 0.0):
+        super().__init__()
+        self.store, self.cfg, self.goals, self.frames = store, cfg, goals, frames
+        self.seed, self.rows = int(seed), batch_size
+        self.global_rows, self.first_row = batch_size * process_count, batch_size * process_index
         self.decisions, self.decision_share = decisions or {}, float(decision_share)
+        self.recorded = recorded if recorded is not None and recorded_share > 0 else None
+        self.recorded_share = float(recorded_share) if self.recorded is not None else 0.0
 
-    def random_map(self, goal_index, rng: np.random.Generator) -> dict:
-        spec = draw_spec(self.store, int(goal_index), rng, self.cfg)
-        options = self.decisions.get(int(goal_index)) if self.decision_share > 0 else None
-        if options is not None and not spec.arrived and rng.random() < self.decision_share:
-            spec = spec._replace(start=int(options[rng.integers(0, len(options))]))
-        drawn = {"spec": spec, "noise": input_noise(rng, self.cfg), "index": np.int64(goal_index)}
+    def __len__(self) -> int:
+        return sys.maxsize  # endless, as Grain's repeat(None)
+
+    def __str__(self) -> str:
+        return f"TrainBatches(goals={len(self.goals)}, rows={self.rows} of {self.global_rows})"
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return self.slice(k)
+        k, g = int(k), self.global_rows
+        rng = np.random.Generator(np.random.Philox(np.random.SeedSequence([self.seed, 1, k])))
+        n_rec = _share_floor(k + 1, g, self.recorded_share) - _share_floor(k, g, self.recorded_share)
+        is_rec = np.zeros(g, bool)
+        if self.recorded is not None:
+            is_rec[rng.permutation(g)[:n_rec]] = True
+        drawn_first = k * g - _share_floor(k, g, self.recorded_share)
+        goals = self.goals[_epoch_order(self.seed, 0, len(self.goals), drawn_first, g - n_rec)]
+        specs = draw_specs(self.store, goals, rng, self.cfg)
+        if self.decision_share > 0:
+            specs = self._decision_starts(specs, rng)
+        noise = self._noise(rng, g - n_rec)
+        rec_noise = self._noise(rng, n_rec) if self.recorded is not None else None
+
+        mine = slice(self.first_row, self.first_row + self.rows)  # this process's rows only from here
+        drawn_rows = np.flatnonzero(~is_rec)
+        take = (drawn_rows >= mine.start) & (drawn_rows < mine.stop)
+        specs = SampleSpecs(*(a[take] for a in specs))
+        fields = build_samples(self.store, specs, None if noise is None else noise[take], self.cfg)
+        index = np.full(self.rows, RECORDED_INDEX, np.int64)
+        local_drawn = drawn_rows[take] - mine.start
+        index[local_drawn] = specs.goal_index
+        if self.recorded is not None and is_rec[mine].any():
+            fields = self._with_recorded(fields, k, is_rec, rec_noise, mine, local_drawn)
+        image = None
         if self.frames is not None:
-            drawn["image"] = current_frame(self.frames, spec, self.cfg)
-        return drawn
+            image = np.stack([current_frame(self.frames, specs[i], self.cfg) for i in range(len(specs))])
+        return Batch(**fields, weight=np.ones(self.rows, np.float32), index=index, image=image)
+
+    def _decision_starts(self, specs: SampleSpecs, rng: np.random.Generator) -> SampleSpecs:
+        """``decision_share``: a non-arrival sample of a goal with decision windows
+        (``decision_starts``) takes its start among them with that probability."""
+        u, v = rng.random(len(specs)), rng.random(len(specs))
+        start = specs.start.copy()
+        for i, goal in enumerate(specs.goal_index.tolist()):
+            options = self.decisions.get(goal)
+            if options is not None and not specs.arrived[i] and u[i] < self.decision_share:
+                start[i] = options[int(v[i] * len(options))]
+        return SampleSpecs(specs.traj, specs.goal_index, specs.target_row, start, specs.arrived)
+
+    def _noise(self, rng: np.random.Generator, n: int) -> np.ndarray | None:
+        if self.cfg.input_noise <= 0:
+            return None
+        return rng.normal(0.0, self.cfg.input_noise, size=(n, self.cfg.context, 2))
+
+    def _with_recorded(self, fields: dict, k: int, is_rec: np.ndarray, noise: np.ndarray | None,
+                       mine: slice, local_drawn: np.ndarray) -> dict:
+        """The batch's recorded rows (``recorded_share`` of the stream, in their own endless
+        permuted order) placed among the drawn ones, with the sampler's input noise on their past."""
+        first = _share_floor(k, self.global_rows, self.recorded_share)
+        rec_rows = np.flatnonzero(is_rec)
+        take = (rec_rows >= mine.start) & (rec_rows < mine.stop)
+        order = _epoch_order(self.seed, 2, len(self.recorded), first, len(rec_rows))[take]
+        rec = {key: self.recorded.arrays[key][order] for key in SAMPLE_FIELDS}
+        if noise is not None:
+            rec["past"] = (rec["past"] + noise[take]).astype(np.float32)
+        out = {}
+        for key in SAMPLE_FIELDS:
+            a = np.empty((self.rows,) + fields[key].shape[1:], fields[key].dtype)
+            a[local_drawn] = fields[key]
+            a[rec_rows[take] - mine.start] = rec[key]
+            out[key] = a
+        return out
 
 
-class Collate:
-    """Grain's ``batch_fn``: a batch's elements (``SampleGoal`` draws, and recorded samples when
-    mixed in) -> one ``Batch``, the drawn rows built together by ``build_samples``."""
+def _share_floor(k: int, rows: int, share: float) -> int:
+    """Recorded rows in the stream's first ``k`` global batches: ``floor(k * rows * share)``."""
+    return int(np.floor(k * rows * share + 1e-9)) if share > 0 else 0
 
-    def __init__(self, store: FeatureStore, cfg: SamplerConfig):
-        self.store, self.cfg = store, cfg
 
-    def __call__(self, elements: list[dict]) -> Batch:
-        drawn = [i for i, e in enumerate(elements) if "spec" in e]
-        recorded = [i for i, e in enumerate(elements) if "spec" not in e]
-        parts = []
-        if drawn:
-            noise = [elements[i]["noise"] for i in drawn]
-            parts.append(build_samples(self.store, specs_of([elements[i]["spec"] for i in drawn]),
-                                       None if noise[0] is None else np.stack(noise), self.cfg))
-        if recorded:
-            parts.append({k: np.stack([elements[i][k] for i in recorded]) for k in SAMPLE_FIELDS})
-        fields = parts[0]
-        if len(parts) == 2:  # back into the elements' order
-            order = np.argsort(drawn + recorded, kind="stable")
-            fields = {k: np.concatenate([parts[0][k], parts[1][k]])[order] for k in SAMPLE_FIELDS}
-        image = np.stack([e["image"] for e in elements]) if "image" in elements[0] else None
-        return Batch(**fields, weight=np.ones(len(elements), np.float32),
-                     index=np.array([e["index"] for e in elements], np.int64), image=image)
+def _epoch_order(seed: int, stream: int, n: int, first: int, count: int) -> np.ndarray:
+    """Positions ``first .. first + count`` of an endless stream over ``n`` items: each epoch a
+    fresh permutation keyed by (seed, stream, epoch)."""
+    e = first + np.arange(count, dtype=np.int64)
+    epoch, pos = e // n, e % n
+    out = np.empty(count, np.int64)
+    for ep in np.unique(epoch).tolist():
+        m = epoch == ep
+        out[m] = _permutation(seed, stream, n, ep)[pos[m]]
+    return out
+
+
+@functools.lru_cache(maxsize=4)  # a batch reads one epoch's permutation, or two at an epoch's end
+def _permutation(seed: int, stream: int, n: int, epoch: int) -> np.ndarray:
+    return np.random.Generator(np.random.Philox(np.random.SeedSequence([seed, stream, epoch]))).permutation(n)
 
 
 # One prefetch thread: it overlaps sampling with the train step, while more threads only fight
@@ -186,49 +266,35 @@ def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int,
     """Endless training batches: ``Batch`` of numpy arrays with ``batch_size`` rows (this
     process's part of the global batch ``batch_size * process_count``).
 
-    source (usable goals) -> shuffle(seed) -> repeat (a new permutation per epoch) -> sample
-    (Grain's per-element RNG) -> batch -> this process's batches -> IterDataset. Every process
-    reads the whole store (the same data path everywhere); each samples only its rows of the global
-    batch, so P processes of ``batch_size`` rows yield what one process of ``P * batch_size`` would.
-    ``num_workers > 0`` adds Grain multiprocessing prefetch (same batches; the iterator state stays
-    checkpointable); ``read_options`` default: ``DEFAULT_READ_OPTIONS``. ``with_image`` fills
-    ``Batch.image`` from ``frames`` (default: ``data.frames=auto`` for this store).
-    ``decision_share``: see ``SampleGoal`` (``train.decision_share``). ``recorded``: this share
-    of the samples (``train.dagger_share``) comes from these, shuffled and repeated on their own,
-    mixed in before batching (``grain.MapDataset.mix``), so the stream is as deterministic and
-    resumable as without them.
+    ``TrainBatches`` draws them (its docstring has the stream). Every process reads the whole store
+    (the same data path everywhere); each builds only its rows of the global batch, so P processes
+    of ``batch_size`` rows yield what one process of ``P * batch_size`` would. ``num_workers > 0``
+    adds Grain multiprocessing prefetch (same batches; the iterator state stays checkpointable);
+    ``read_options`` default: ``DEFAULT_READ_OPTIONS``. ``with_image`` fills ``Batch.image`` from
+    ``frames`` (default: ``data.frames=auto`` for this store). ``decision_share``
+    (``train.decision_share``): a non-arrival sample of a goal that has decision windows
+    (``decision_starts``) takes its start among them with that probability. ``recorded``: this
+    share of the samples (``train.dagger_share``) comes from these, permuted and repeated on their
+    own, so the stream is as deterministic and resumable as without them.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    source = GoalSource(store, sampler_cfg, trajectories)
-    if len(source) == 0:
+    goals = usable_goals(store, sampler_cfg, trajectories)
+    if len(goals) == 0:
         raise ValueError(f"{store.path}: no usable goals for the sampler config "
                          f"(context {sampler_cfg.context}, search [{sampler_cfg.search_lower}, "
                          f"{sampler_cfg.search_upper}]); {store.num_goals} goals in the store")
-    ds = grain.MapDataset.source(source)
-    if len(ds) < batch_size * process_count:
-        raise ValueError(f"{store.path}: {len(ds)} usable goals, fewer than one global batch of "
+    if len(goals) < batch_size * process_count:
+        raise ValueError(f"{store.path}: {len(goals)} usable goals, fewer than one global batch of "
                          f"{batch_size * process_count}")
-    # One global stream for all processes: the shuffled, sampled goals cut into per-process batches,
-    # batch k of process p = rows [p*B, (p+1)*B) of global batch k. A job gets the batches (and the
-    # per-element RNG, keyed by the global element index) of one process feeding every device.
-    sample_seed = int(np.random.SeedSequence([seed, 0]).generate_state(1)[0])
-    decisions = decision_starts(store, source.goals, sampler_cfg) if decision_share > 0 else None
-    ds = (ds.shuffle(seed=seed)
-          .repeat(None)
-          .random_map(SampleGoal(store, sampler_cfg, _image_source(store, with_image, frames),
-                                 decisions, decision_share), seed=sample_seed))
-    if recorded is not None and recorded_share > 0:
-        if with_image:
-            raise ValueError(f"{recorded.path}: recorded samples hold features only; a policy that reads "
-                             "pixels cannot train on them")
-        extra_seed = int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])
-        extra = (grain.MapDataset.source(recorded).shuffle(seed=extra_seed).repeat(None)
-                 .random_map(NoisyPast(sampler_cfg), seed=extra_seed))
-        ds = grain.MapDataset.mix([ds, extra], [1.0 - recorded_share, recorded_share])
-    ds = ds.batch(batch_size, drop_remainder=True, batch_fn=Collate(store, sampler_cfg))
-    if process_count > 1:  # lazy: a process samples only its own rows
-        ds = ds[process_index::process_count]
+    if recorded is not None and recorded_share > 0 and with_image:
+        raise ValueError(f"{recorded.path}: recorded samples hold features only; a policy that reads "
+                         "pixels cannot train on them")
+    decisions = decision_starts(store, goals, sampler_cfg) if decision_share > 0 else None
+    ds = TrainBatches(store, sampler_cfg, goals, seed=seed, batch_size=batch_size, process_index=process_index,
+                      process_count=process_count, frames=_image_source(store, with_image, frames),
+                      decisions=decisions, decision_share=decision_share, recorded=recorded,
+                      recorded_share=recorded_share)
     it = ds.to_iter_dataset(read_options or DEFAULT_READ_OPTIONS)
     if num_workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))

@@ -1,7 +1,7 @@
 """Whole samples recorded elsewhere, mixed into the training stream (``train.dagger_samples``,
 ``train.dagger_share``): a policy's own closed-loop states labelled with the walkers' way
 (``sim/dagger.py`` writes them; docs/research/grounding.md). ``pipeline.train_dataset`` mixes
-them in before batching."""
+them into its batches."""
 
 from __future__ import annotations
 
@@ -81,15 +81,3 @@ class RecordedSamples(grain.sources.RandomAccessDataSource):
     def __repr__(self) -> str:
         return f"RecordedSamples({str(self.path)!r}, samples={len(self)})"
 
-
-class NoisyPast(grain.transforms.RandomMap):
-    """The sampler's input noise on a recorded sample's past poses, as ``build_sample`` adds it."""
-
-    def __init__(self, cfg: SamplerConfig):
-        self.noise = float(cfg.input_noise)
-
-    def random_map(self, sample: dict[str, np.ndarray], rng: np.random.Generator) -> dict[str, np.ndarray]:
-        if self.noise > 0:
-            sample = {**sample, "past": (sample["past"] + rng.normal(0.0, self.noise, sample["past"].shape))
-                      .astype(np.float32)}
-        return sample
