@@ -61,8 +61,9 @@ def make_random_store(path: Path, n_traj: int, frames: int, d_v: int, d_t: int, 
 
 
 class _PerElementDraws(pipeline.grain.transforms.RandomMap):
-    """The composition ``pipeline.TrainBatches`` replaced: each sample's draws made alone in Grain's
-    per-element map (its RNG keyed by the element), the arrays then built a batch at a time."""
+    """The composition ``pipeline.TrainBatches`` replaced: each sample's draws in Grain's
+    per-element map (its RNG keyed by the element), the arrays then built a batch at a time. The
+    same stream, batch for batch (``main`` checks the first ones)."""
 
     def __init__(self, store, cfg):
         self.store, self.cfg = store, cfg
@@ -72,7 +73,7 @@ class _PerElementDraws(pipeline.grain.transforms.RandomMap):
         return {"spec": spec, "noise": sampling.input_noise(rng, self.cfg), "index": np.int64(goal)}
 
 
-def per_element_dataset(store, cfg, batch: int):
+def per_element_dataset(store, cfg, batch: int, seed: int = 0):
     def collate(elements):
         noise = [e["noise"] for e in elements]
         fields = sampling.build_samples(store, sampling.specs_of([e["spec"] for e in elements]),
@@ -80,8 +81,10 @@ def per_element_dataset(store, cfg, batch: int):
         return Batch(**fields, weight=np.ones(len(elements), np.float32),
                      index=np.array([e["index"] for e in elements], np.int64), image=None)
 
-    ds = (pipeline.grain.MapDataset.source(pipeline.GoalSource(store, cfg)).shuffle(seed=0).repeat(None)
-          .random_map(_PerElementDraws(store, cfg), seed=1).batch(batch, drop_remainder=True, batch_fn=collate))
+    sample_seed = int(np.random.SeedSequence([seed, 0]).generate_state(1)[0])  # train_dataset's
+    ds = (pipeline.grain.MapDataset.source(pipeline.GoalSource(store, cfg)).shuffle(seed=seed).repeat(None)
+          .random_map(_PerElementDraws(store, cfg), seed=sample_seed)
+          .batch(batch, drop_remainder=True, batch_fn=collate))
     return ds.to_iter_dataset(pipeline.DEFAULT_READ_OPTIONS)
 
 
@@ -143,7 +146,11 @@ def main(argv: list[str] | None = None) -> None:
             reference = iter(per_element_dataset(store, sampler, args.batch)) if args.per_element else None
             if reference is not None:
                 rates["per_element"], rates["per_element_loop"] = [], []
-                next(reference)
+                first = iter(pipeline.train_dataset(store, sampler, seed=0, batch_size=args.batch))
+                for _ in range(3):  # the same stream: what is timed is the composition alone
+                    a, b = next(first), next(reference)
+                    if not all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("index", "past", "obs")):
+                        raise SystemExit("the per-element composition no longer gives train_dataset's stream")
             for _ in range(args.repeats):  # alternate, so a slow phase hits all of them
                 rates["loader"].append(loader_window(it, args.loader_steps, args.batch))
                 if reference is not None:

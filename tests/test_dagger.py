@@ -10,9 +10,9 @@ from random_store import make_random_store
 
 from urbannav_jax.config import ConfigError, SamplerConfig, load_config
 from urbannav_jax.data.pipeline import train_dataset
-from urbannav_jax.data.recorded import RECORDED_INDEX, RecordedSamples
 from urbannav_jax.data.store import StoreError
-from urbannav_jax.sim.dagger import RETURN_M, WalkerWay, label
+from urbannav_jax.projects.grounding.dagger import RETURN_M, WalkerWay, label
+from urbannav_jax.projects.grounding.recorded import RECORDED_INDEX, RecordedSamples
 
 D_V, D_T = 8, 4
 CFG = SamplerConfig()
@@ -65,7 +65,7 @@ def test_recorded_samples_join_the_stream_at_their_share_deterministically(store
     rec = RecordedSamples.open(_write(tmp_path / "s.npz", arrays), store, CFG, None)
 
     def stream():
-        return iter(train_dataset(store, CFG, seed=0, batch_size=16, recorded=rec, recorded_share=0.25))
+        return iter(train_dataset(store, CFG, seed=0, batch_size=16, extensions=[rec.with_share(0.25)]))
 
     it = stream()
     batches = [next(it) for _ in range(25)]

@@ -6,9 +6,10 @@ from random_store import make_random_store
 
 from urbannav_jax.config import SamplerConfig
 from urbannav_jax.data import pipeline
-from urbannav_jax.data.sampling import decision_starts, headings, usable_goals
+from urbannav_jax.data.sampling import usable_goals
 from urbannav_jax.data.store import FeatureStore, Target
 from urbannav_jax.data.store_writer import StoreWriter
+from urbannav_jax.projects.grounding.decisions import DecisionWindows, decision_starts, headings
 
 CFG = SamplerConfig()
 
@@ -66,7 +67,8 @@ def test_no_decision_without_a_turn(tmp_path):
 
 
 def _batches(store, share: float, n: int = 3):
-    it = iter(pipeline.train_dataset(store, CFG, seed=3, batch_size=8, decision_share=share))
+    rule = DecisionWindows(decision_starts(store, usable_goals(store, CFG), CFG), share)
+    it = iter(pipeline.train_dataset(store, CFG, seed=3, batch_size=8, extensions=[rule]))
     return [next(it) for _ in range(n)]
 
 

@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import grain
 import numpy as np
 import pytest
 from random_store import make_random_store
@@ -22,7 +23,7 @@ from urbannav_jax.data.pipeline import (
     split_trajectories,
     train_dataset,
 )
-from urbannav_jax.data.sampling import build_sample, usable_goals
+from urbannav_jax.data.sampling import build_sample, build_samples, draw_spec, input_noise, specs_of, usable_goals
 from urbannav_jax.data.store import StoreError, Target
 from urbannav_jax.data.store_writer import StoreWriter
 
@@ -75,6 +76,37 @@ def test_epochs_cover_every_goal_and_redraw(store):
     seen = np.concatenate([b.index for b in e1])
     assert len(np.unique(seen)) == len(seen) and set(seen) <= set(goals)  # a permutation per epoch
     assert not np.array_equal(seen, np.concatenate([b.index for b in e2]))  # a new one the next epoch
+
+
+class _PerElement(grain.transforms.RandomMap):
+    """Each sample's draws in Grain's per-element map: the composition whose stream
+    ``TrainBatches`` reproduces."""
+
+    def __init__(self, store):
+        self.store = store
+
+    def random_map(self, goal, rng):
+        return draw_spec(self.store, int(goal), rng, CFG), input_noise(rng, CFG)
+
+
+def test_the_stream_is_grains_per_element_composition(store):
+    """source -> shuffle(seed) -> repeat -> random_map -> batch, element for element, across an
+    epoch's end and for each process's rows."""
+    seed, n = 7, len(usable_goals(store, CFG)) // 4 + 3
+    sample_seed = int(np.random.SeedSequence([seed, 0]).generate_state(1)[0])
+    reference = (grain.MapDataset.source(GoalSource(store, CFG)).shuffle(seed=seed).repeat(None)
+                 .random_map(_PerElement(store), seed=sample_seed).batch(4, drop_remainder=True, batch_fn=list))
+    ours = take(iter(train_dataset(store, CFG, seed=seed, batch_size=4)), n)
+    halves = [take(iter(train_dataset(store, CFG, seed=seed, batch_size=2, process_index=p, process_count=2)), n)
+              for p in (0, 1)]
+    for k, b in enumerate(ours):
+        drawn = reference[k]
+        specs = specs_of([spec for spec, _ in drawn])
+        fields = build_samples(store, specs, np.stack([noise for _, noise in drawn]), CFG)
+        np.testing.assert_array_equal(b.index, specs.goal_index)
+        for f, v in fields.items():
+            np.testing.assert_array_equal(getattr(b, f), v, err_msg=f)
+            np.testing.assert_array_equal(np.concatenate([getattr(h[k], f) for h in halves]), v, err_msg=f)
 
 
 def test_resume_from_iterator_state(store):

@@ -291,7 +291,7 @@ def test_a_pixel_policy_gets_the_benchmarks_drawn_frames(tmp_path):
 def test_decision_windows_score_the_chosen_splits_walks(tiny_run, tmp_path):
     import json
 
-    from urbannav_jax.sim import decision_windows
+    from urbannav_jax.projects.grounding import decision_windows
 
     out = tmp_path / "dw.json"
     assert decision_windows.main([str(tiny_run), "--split", "train", "--walks", "2", "--out", str(out)]) == 0
@@ -464,9 +464,9 @@ def test_the_decisions_table_scores_the_turns():
 def test_recorded_states_carry_what_the_policy_saw_and_the_walkers_way(tiny_run, tmp_path):
     from random_store import make_random_store
 
-    from urbannav_jax.data.recorded import RecordedSamples
+    from urbannav_jax.projects.grounding import dagger
+    from urbannav_jax.projects.grounding.recorded import RecordedSamples
     from urbannav_jax.run_files import RunDir
-    from urbannav_jax.sim import dagger
 
     out, near_turns = tmp_path / "states.npz", tmp_path / "turns.npz"
     assert dagger.main([str(tiny_run), "--episodes", "2", "--out", str(out), "--all-states"]) == 0

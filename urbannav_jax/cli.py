@@ -188,8 +188,9 @@ _TABLE = (
     ("The embedded benchmark", (
         ("closed-loop", _delegate("urbannav_jax.sim"), "run policies in the simulated city"),
         ("benchmark", _delegate("urbannav_jax.benchmark"), "every method on the embedded benchmark"),
-        ("dagger", _delegate("urbannav_jax.sim.dagger"), "a policy's closed-loop states as training samples"),
-        ("decision-windows", _delegate("urbannav_jax.sim.decision_windows"),
+        ("dagger", _delegate("urbannav_jax.projects.grounding.dagger"),
+         "a policy's closed-loop states as training samples"),
+        ("decision-windows", _delegate("urbannav_jax.projects.grounding.decision_windows"),
          "open-loop turns at the test walks' intersections"),
     )),
 )

@@ -29,7 +29,7 @@ from urbannav_jax.config.loading import (
     yaml_value,
 )
 from urbannav_jax.config.model import PUBLISHED_BASELINE_WIDTH, ModelConfig, baseline_width
-from urbannav_jax.config.schema import Config, flat_items, resumable_keys, value_rules
+from urbannav_jax.config.schema import Config, flat_items, owned_keys, resumable_keys, value_rules
 from urbannav_jax.config.training import (
     CONTROLS,
     BestMetric,
@@ -47,5 +47,5 @@ __all__ = [
     "DataConfig", "DistConfig", "EvalConfig", "LossConfig", "ModelConfig", "OptimConfig", "PRECISION_DTYPES",
     "PUBLISHED_BASELINE_WIDTH", "Rule", "SamplerConfig", "SynthConfig", "TrainConfig", "baseline_width", "coerce",
     "dump_yaml", "flat_items", "from_dict", "help_text", "knob", "load_config", "parse_override", "profile_window",
-    "resumable_keys", "to_dict", "validate", "value_rules", "yaml_value",
+    "owned_keys", "resumable_keys", "to_dict", "validate", "value_rules", "yaml_value",
 ]

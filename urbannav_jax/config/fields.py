@@ -21,11 +21,14 @@ class Rule(NamedTuple):
     expected: str
 
 
-def knob(default: Any, rule: Rule | None = None, *, resumable: bool = False) -> Any:
+def knob(default: Any, rule: Rule | None = None, *, resumable: bool = False, owner: str = "") -> Any:
     """A config field: its default, its range rule (checked by ``validate``, with the same one-line
-    error wherever the value came from) and ``resumable`` for a key that changes how a run is
-    watched, paced, placed or scored, not what it trains (``resumable_keys()`` lists them)."""
-    metadata = {**({"rule": rule} if rule else {}), **({"resumable": True} if resumable else {})}
+    error wherever the value came from), ``resumable`` for a key that changes how a run is
+    watched, paced, placed or scored, not what it trains (``resumable_keys()`` lists them), and
+    ``owner``, the research project that gives the key its effect (``owned_keys()``): a run that
+    sets it without that project installed is refused (``data/extensions.py``)."""
+    metadata = {**({"rule": rule} if rule else {}), **({"resumable": True} if resumable else {}),
+                **({"owner": owner} if owner else {})}
     return dataclasses.field(default=default, metadata=metadata)
 
 

@@ -85,3 +85,15 @@ def value_rules(cls: type | None = None, prefix: str = "") -> dict[str, Rule]:
         elif "rule" in f.metadata:
             rules[key] = f.metadata["rule"]
     return rules
+
+
+def owned_keys(cfg: Any, prefix: str = "") -> list[tuple[str, Any, Any, str]]:
+    """(dotted key, value, default, owning project) for every field a research project owns."""
+    out = []
+    for name, f in _fields(type(cfg)).items():
+        value, key = getattr(cfg, name), f"{prefix}{name}"
+        if dataclasses.is_dataclass(value):
+            out.extend(owned_keys(value, key + "."))
+        elif "owner" in f.metadata:
+            out.append((key, value, f.default, f.metadata["owner"]))
+    return out

@@ -103,13 +103,13 @@ class TrainConfig:
     init_from: str = ""
     text_blind: bool = False  # zero the instruction features (the text-blind control)
     # share of training samples whose start is drawn among the goal's decision windows (straight
-    # context, a turn ahead, the goal in view of a context frame: data/sampling.py decision_starts)
+    # context, a turn ahead, the goal in view of a context frame: projects/grounding/decisions.py)
     # instead of uniformly; 0 = the authors' sampler. Evaluation sets are never reweighted.
-    decision_share: float = knob(0.0, UNIT_CLOSED)
+    decision_share: float = knob(0.0, UNIT_CLOSED, owner="grounding")
     # a policy's own closed-loop states, labelled with the walkers' way (urbannav dagger
     # writes the .npz): this share of the training samples is drawn from them, the rest from the store
-    dagger_samples: str = ""
-    dagger_share: float = knob(0.0, UNIT_OPEN)
+    dagger_samples: str = knob("", owner="grounding")
+    dagger_share: float = knob(0.0, UNIT_OPEN, owner="grounding")
     # "bf16": bfloat16 compute (model.dtype=bfloat16 follows), float32 params, optimizer state, loss
     # and metrics; "f32": float32 throughout. Setting either key sets both; contradicting them is an error.
     precision: Literal["f32", "bf16"] = "f32"

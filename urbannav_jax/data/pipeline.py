@@ -1,9 +1,9 @@
 """Grain pipelines over a feature store: endless training batches and the fixed evaluation set.
 
 Training (``train_dataset``): the usable goals of a store, a fresh permutation each epoch; every
-visit re-draws a goal's sample by the authors' sampler (instruction, arrival, start, noise), a
-global batch at a time from an RNG keyed by (seed, batch index) (``TrainBatches``). The iterator
-is deterministic for a seed and resumes exactly from ``get_state()`` (saved in the orbax checkpoint).
+visit re-draws a goal's sample by the authors' sampler (instruction, arrival, start, noise) from
+an RNG keyed by (seed, element index) (``TrainBatches``). The iterator is deterministic for a seed
+and resumes exactly from ``get_state()`` (saved in the orbax checkpoint).
 
 Evaluation (``build_eval_set`` / ``ensure_eval_set`` / ``eval_batches``): the sampler's draws are
 made once, stored beside the store as an ``.npz`` named by the seed and a hash of the sampler
@@ -18,14 +18,13 @@ Grain worker; ``Batch.image`` is None otherwise.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import os
 import sys
 import warnings
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import grain
@@ -35,13 +34,15 @@ from urbannav_jax import atomic
 from urbannav_jax.config import DataConfig, SamplerConfig
 from urbannav_jax.data.batch import SAMPLE_FIELDS, Batch
 from urbannav_jax.data.frames import FrameSource, frame_source
-from urbannav_jax.data.recorded import RECORDED_INDEX, RecordedSamples
+from urbannav_jax.data.extensions import MIXED_INDEX, MixedSource, StartRule, StreamExtension
 from urbannav_jax.data.sampling import (
+    SampleSpec,
     SampleSpecs,
     build_samples,
-    decision_starts,
+    draw_spec,
     draw_specs,
     input_noise,
+    specs_of,
     usable_goals,
 )
 from urbannav_jax.data.store import FeatureStore, StoreError
@@ -101,39 +102,44 @@ def current_frame(frames: FrameSource, spec, cfg: SamplerConfig) -> np.ndarray:
 
 
 class TrainBatches(grain.MapDataset):
-    """Endless training batches drawn a global batch at a time: item ``k`` is this process's rows
-    (``process_index * batch_size`` onwards) of global batch ``k`` (``batch_size * process_count``
-    rows), so P processes of B rows read what one process of P * B rows would.
+    """Endless training batches: item ``k`` is this process's rows (``process_index * batch_size``
+    onwards) of global batch ``k`` (``batch_size * process_count`` rows), so P processes of B rows
+    read what one process of P * B rows would.
 
-    The stream: element ``e`` of epoch ``e // N`` is goal ``perm[e % N]`` of that epoch's own
-    permutation of the N usable goals (a fresh one per epoch); global batch ``k`` holds elements
-    ``k * G ..`` (G rows, fewer when recorded rows are mixed in) and makes its draws from one
-    generator keyed by (seed, k), vectorised over the batch in this order: the recorded rows'
-    places (only with recorded samples), the authors' sampler's draws (``draw_specs``: instruction,
-    arrival, start), the decision draws (only with ``decision_share > 0``), the drawn rows' input
-    noise, the recorded rows' input noise. Only the draws a feature needs are made, so the default
-    stream is the same with or without them.
+    The stream is the one Grain's per-element composition gives (source -> shuffle(seed) ->
+    repeat -> random_map -> batch), element for element: element ``e`` of epoch ``e // N`` is goal
+    ``index_shuffle(e % N)`` of that epoch's permutation of the N usable goals, and its draws (the
+    authors' sampler's instruction, arrival and start, then each ``StartRule``'s, then the input
+    noise) come from the generator Grain's ``RngPool`` keys by ``e``. With a ``MixedSource``,
+    element ``j`` of the stream is one of its samples when ``floor((j + 1) * share)`` steps up, and
+    the drawn elements keep their own count.
 
-    Why a batch at a time instead of Grain's per-element composition (source -> shuffle -> repeat
-    -> random_map -> batch): its per-element machinery (an index shuffle, an RNG reset and its
-    statistics for every sample) was 3.3 of its 4.2 ms per 64-sample batch here, on the two cores
-    the train step's XLA threads need; the same kind of draws, vectorised, take 0.95 ms
-    (docs/performance.md). Grain still runs the iterator, its prefetch and worker processes, and
-    the checkpointable state (``{"next_index": k}``).
+    Why not the composition itself: its layers and their statistics, run for every sample, took
+    about half of its 4.2 ms per 64-sample batch here; without them the loader is 1.22x (the rest is
+    the draws, which keep the stream the authors' sampler's; docs/performance.md). It is also
+    where the research projects' stream extensions plug in (``data/extensions.py``). Grain still
+    runs the iterator, its prefetch and worker processes, and the checkpointable state
+    (``{"next_index": k}``, as before).
     """
 
     def __init__(self, store: FeatureStore, cfg: SamplerConfig, goals: np.ndarray, *, seed: int,
                  batch_size: int, process_index: int = 0, process_count: int = 1,
-                 frames: FrameSource | None = None, decisions: dict[int, np.ndarray] | None = None,
-                 decision_share: float = 0.0, recorded: RecordedSamples | None = None,
-                 recorded_share: float = 0.0):
+                 frames: FrameSource | None = None, extensions: Sequence[StreamExtension] = ()):
         super().__init__()
         self.store, self.cfg, self.goals, self.frames = store, cfg, goals, frames
-        self.seed, self.rows = int(seed), batch_size
+        self.rows = batch_size
         self.global_rows, self.first_row = batch_size * process_count, batch_size * process_index
-        self.decisions, self.decision_share = decisions or {}, float(decision_share)
-        self.recorded = recorded if recorded is not None and recorded_share > 0 else None
-        self.recorded_share = float(recorded_share) if self.recorded is not None else 0.0
+        self.start_rules = [e for e in extensions if isinstance(e, StartRule)]
+        mixed = [e for e in extensions if isinstance(e, MixedSource) and e.share > 0]
+        if len(mixed) > 1:
+            raise ValueError(f"{', '.join(m.where for m in mixed)}: expected at most one mixed-in sample source")
+        self.mixed = mixed[0] if mixed else None
+        self.share = self.mixed.share if self.mixed is not None else 0.0
+        # the seeds the composition used: its shuffle's, its random_map's, the mixed source's
+        self.shuffle_seed = int(seed)
+        self.draws = grain.experimental.RngPool(int(np.random.SeedSequence([seed, 0]).generate_state(1)[0]))
+        self.mixed_seed = int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])
+        self.mixed_draws = grain.experimental.RngPool(self.mixed_seed)
 
     def __len__(self) -> int:
         return sys.maxsize  # endless, as Grain's repeat(None)
@@ -144,91 +150,75 @@ class TrainBatches(grain.MapDataset):
     def __getitem__(self, k):
         if isinstance(k, slice):
             return self.slice(k)
-        k, g = int(k), self.global_rows
-        rng = np.random.Generator(np.random.Philox(np.random.SeedSequence([self.seed, 1, k])))
-        n_rec = _share_floor(k + 1, g, self.recorded_share) - _share_floor(k, g, self.recorded_share)
-        is_rec = np.zeros(g, bool)
-        if self.recorded is not None:
-            is_rec[rng.permutation(g)[:n_rec]] = True
-        drawn_first = k * g - _share_floor(k, g, self.recorded_share)
-        goals = self.goals[_epoch_order(self.seed, 0, len(self.goals), drawn_first, g - n_rec)]
-        specs = draw_specs(self.store, goals, rng, self.cfg)
-        if self.decision_share > 0:
-            specs = self._decision_starts(specs, rng)
-        noise = self._noise(rng, g - n_rec)
-        rec_noise = self._noise(rng, n_rec) if self.recorded is not None else None
-
-        mine = slice(self.first_row, self.first_row + self.rows)  # this process's rows only from here
-        drawn_rows = np.flatnonzero(~is_rec)
-        take = (drawn_rows >= mine.start) & (drawn_rows < mine.stop)
-        specs = SampleSpecs(*(a[take] for a in specs))
-        fields = build_samples(self.store, specs, None if noise is None else noise[take], self.cfg)
-        index = np.full(self.rows, RECORDED_INDEX, np.int64)
-        local_drawn = drawn_rows[take] - mine.start
-        index[local_drawn] = specs.goal_index
-        if self.recorded is not None and is_rec[mine].any():
-            fields = self._with_recorded(fields, k, is_rec, rec_noise, mine, local_drawn)
+        first = int(k) * self.global_rows + self.first_row
+        specs, noise, drawn_at, mixed, mixed_at = [], [], [], [], []
+        for row, j in enumerate(range(first, first + self.rows)):
+            before = _mixed_before(j, self.share)
+            if _mixed_before(j + 1, self.share) > before:
+                mixed.append(before)
+                mixed_at.append(row)
+                continue
+            spec, eps = self._draw(j - before)
+            specs.append(spec)
+            noise.append(eps)
+            drawn_at.append(row)
+        fields = {}
+        if specs:
+            fields = build_samples(self.store, specs_of(specs), None if noise[0] is None else np.stack(noise), self.cfg)
+        index = np.full(self.rows, MIXED_INDEX, np.int64)
+        index[drawn_at] = [spec.goal_index for spec in specs]
+        if mixed:
+            fields = self._with_mixed(fields, drawn_at, mixed, mixed_at)
         image = None
         if self.frames is not None:
-            image = np.stack([current_frame(self.frames, specs[i], self.cfg) for i in range(len(specs))])
+            image = np.stack([current_frame(self.frames, spec, self.cfg) for spec in specs])
         return Batch(**fields, weight=np.ones(self.rows, np.float32), index=index, image=image)
 
-    def _decision_starts(self, specs: SampleSpecs, rng: np.random.Generator) -> SampleSpecs:
-        """``decision_share``: a non-arrival sample of a goal with decision windows
-        (``decision_starts``) takes its start among them with that probability."""
-        u, v = rng.random(len(specs)), rng.random(len(specs))
-        start = specs.start.copy()
-        for i, goal in enumerate(specs.goal_index.tolist()):
-            options = self.decisions.get(goal)
-            if options is not None and not specs.arrived[i] and u[i] < self.decision_share:
-                start[i] = options[int(v[i] * len(options))]
-        return SampleSpecs(specs.traj, specs.goal_index, specs.target_row, start, specs.arrived)
+    def _draw(self, d: int) -> tuple[SampleSpec, np.ndarray | None]:
+        """The spec and input noise of drawn element ``d``, from its own generator."""
+        goal = self.goals[_shuffled(d, len(self.goals), self.shuffle_seed)]
+        rng = self.draws.acquire_rng(d)
+        try:
+            spec = draw_spec(self.store, int(goal), rng, self.cfg)
+            for rule in self.start_rules:
+                spec = rule(spec, rng)
+            return spec, input_noise(rng, self.cfg)
+        finally:
+            self.draws.release_rng(rng)
 
-    def _noise(self, rng: np.random.Generator, n: int) -> np.ndarray | None:
-        if self.cfg.input_noise <= 0:
-            return None
-        return rng.normal(0.0, self.cfg.input_noise, size=(n, self.cfg.context, 2))
-
-    def _with_recorded(self, fields: dict, k: int, is_rec: np.ndarray, noise: np.ndarray | None,
-                       mine: slice, local_drawn: np.ndarray) -> dict:
-        """The batch's recorded rows (``recorded_share`` of the stream, in their own endless
-        permuted order) placed among the drawn ones, with the sampler's input noise on their past."""
-        first = _share_floor(k, self.global_rows, self.recorded_share)
-        rec_rows = np.flatnonzero(is_rec)
-        take = (rec_rows >= mine.start) & (rec_rows < mine.stop)
-        order = _epoch_order(self.seed, 2, len(self.recorded), first, len(rec_rows))[take]
-        rec = {key: self.recorded.arrays[key][order] for key in SAMPLE_FIELDS}
-        if noise is not None:
-            rec["past"] = (rec["past"] + noise[take]).astype(np.float32)
+    def _with_mixed(self, fields: dict, drawn_at: list[int], mixed: list[int], mixed_at: list[int]) -> dict:
+        """The batch's mixed-in rows, in their own endless permuted order, placed among the drawn
+        ones, with the sampler's input noise on their past (each from its own generator)."""
+        n = len(self.mixed)
+        extra = self.mixed.rows(np.array([_shuffled(m, n, self.mixed_seed) for m in mixed], np.int64))
+        if self.cfg.input_noise > 0:
+            eps = []
+            for m in mixed:
+                rng = self.mixed_draws.acquire_rng(m)
+                eps.append(rng.normal(0.0, self.cfg.input_noise, (self.cfg.context, 2)))
+                self.mixed_draws.release_rng(rng)
+            extra["past"] = (extra["past"] + np.stack(eps)).astype(np.float32)
         out = {}
         for key in SAMPLE_FIELDS:
-            a = np.empty((self.rows,) + fields[key].shape[1:], fields[key].dtype)
-            a[local_drawn] = fields[key]
-            a[rec_rows[take] - mine.start] = rec[key]
+            like = fields[key] if drawn_at else extra[key]
+            a = np.empty((self.rows,) + like.shape[1:], like.dtype)
+            if drawn_at:
+                a[drawn_at] = fields[key]
+            a[mixed_at] = extra[key]
             out[key] = a
         return out
 
 
-def _share_floor(k: int, rows: int, share: float) -> int:
-    """Recorded rows in the stream's first ``k`` global batches: ``floor(k * rows * share)``."""
-    return int(np.floor(k * rows * share + 1e-9)) if share > 0 else 0
+def _mixed_before(j: int, share: float) -> int:
+    """Mixed-in elements among the stream's first ``j``: ``floor(j * share)``."""
+    return int(j * share + 1e-9) if share > 0 else 0
 
 
-def _epoch_order(seed: int, stream: int, n: int, first: int, count: int) -> np.ndarray:
-    """Positions ``first .. first + count`` of an endless stream over ``n`` items: each epoch a
-    fresh permutation keyed by (seed, stream, epoch)."""
-    e = first + np.arange(count, dtype=np.int64)
-    epoch, pos = e // n, e % n
-    out = np.empty(count, np.int64)
-    for ep in np.unique(epoch).tolist():
-        m = epoch == ep
-        out[m] = _permutation(seed, stream, n, ep)[pos[m]]
-    return out
-
-
-@functools.lru_cache(maxsize=4)  # a batch reads one epoch's permutation, or two at an epoch's end
-def _permutation(seed: int, stream: int, n: int, epoch: int) -> np.ndarray:
-    return np.random.Generator(np.random.Philox(np.random.SeedSequence([seed, stream, epoch]))).permutation(n)
+def _shuffled(i: int, n: int, seed: int) -> int:
+    """Element ``i`` of an endless stream over ``n`` items, as Grain's ``shuffle(seed).repeat()``
+    orders it: a permutation per epoch, seeded ``seed + epoch``."""
+    epoch, pos = divmod(i, n)
+    return grain.experimental.index_shuffle(pos, max_index=n - 1, seed=(seed + epoch) % 2**32, rounds=4)
 
 
 # One prefetch thread: it overlaps sampling with the train step, while more threads only fight
@@ -261,8 +251,7 @@ def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int,
                   trajectories: np.ndarray | None = None, process_index: int = 0, process_count: int = 1,
                   num_workers: int = 0, read_options: grain.ReadOptions | None = None,
                   with_image: bool = False, frames: FrameSource | None = None,
-                  decision_share: float = 0.0, recorded: RecordedSamples | None = None,
-                  recorded_share: float = 0.0) -> grain.IterDataset:
+                  extensions: Sequence[StreamExtension] = ()) -> grain.IterDataset:
     """Endless training batches: ``Batch`` of numpy arrays with ``batch_size`` rows (this
     process's part of the global batch ``batch_size * process_count``).
 
@@ -271,11 +260,9 @@ def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int,
     of ``batch_size`` rows yield what one process of ``P * batch_size`` would. ``num_workers > 0``
     adds Grain multiprocessing prefetch (same batches; the iterator state stays checkpointable);
     ``read_options`` default: ``DEFAULT_READ_OPTIONS``. ``with_image`` fills ``Batch.image`` from
-    ``frames`` (default: ``data.frames=auto`` for this store). ``decision_share``
-    (``train.decision_share``): a non-arrival sample of a goal that has decision windows
-    (``decision_starts``) takes its start among them with that probability. ``recorded``: this
-    share of the samples (``train.dagger_share``) comes from these, permuted and repeated on their
-    own, so the stream is as deterministic and resumable as without them.
+    ``frames`` (default: ``data.frames=auto`` for this store). ``extensions``: the research
+    projects' changes to the stream (``data/extensions.py``: start rules, a mixed-in sample
+    source), as deterministic and resumable as the stream without them.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -287,14 +274,13 @@ def train_dataset(store: FeatureStore, sampler_cfg: SamplerConfig, *, seed: int,
     if len(goals) < batch_size * process_count:
         raise ValueError(f"{store.path}: {len(goals)} usable goals, fewer than one global batch of "
                          f"{batch_size * process_count}")
-    if recorded is not None and recorded_share > 0 and with_image:
-        raise ValueError(f"{recorded.path}: recorded samples hold features only; a policy that reads "
-                         "pixels cannot train on them")
-    decisions = decision_starts(store, goals, sampler_cfg) if decision_share > 0 else None
+    for e in extensions:
+        if isinstance(e, MixedSource) and e.share > 0 and with_image:
+            raise ValueError(f"{e.where}: mixed-in samples hold features only; a policy that reads "
+                             "pixels cannot train on them")
     ds = TrainBatches(store, sampler_cfg, goals, seed=seed, batch_size=batch_size, process_index=process_index,
                       process_count=process_count, frames=_image_source(store, with_image, frames),
-                      decisions=decisions, decision_share=decision_share, recorded=recorded,
-                      recorded_share=recorded_share)
+                      extensions=extensions)
     it = ds.to_iter_dataset(read_options or DEFAULT_READ_OPTIONS)
     if num_workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))

@@ -204,54 +204,7 @@ def build_sample(store: FeatureStore, spec: SampleSpec, noise_rng: np.random.Gen
     return {k: v[0] for k, v in out.items()}
 
 
-# ----------------------------------------------------------------------------- decision windows
-
-PAST_STRAIGHT_DEG = 15.0  # the context walks straight on: heading changes at most this much over it
-FUTURE_TURN_DEG = 45.0  # ... and the horizon turns at least this much: a decision at an intersection
+# Where a frame shows the goal: what the goal head's loss (``model.goal_head``) and the decision
+# windows both take as "in view".
 GOAL_VIEW_DEG = 60.0  # the goal lies within this bearing of the current view axis (a 120 degree camera)
 GOAL_VIEW_M = 60.0  # ... and this close (farther landmarks are not resolved)
-
-
-def headings(poses_Nx7: np.ndarray) -> np.ndarray:
-    """(N,) unwrapped ground-plane heading of each camera's optical axis, radians: the z axis of
-    the pose's rotation projected on the x-z plane (the plane the waypoints live in)."""
-    forward = quat_to_matrix(np.asarray(poses_Nx7, dtype=np.float64)[:, 3:7])[:, :, 2]
-    return np.unwrap(np.arctan2(forward[:, 0], forward[:, 2]))
-
-
-def decision_starts(store: FeatureStore, goal_indices: np.ndarray, cfg: SamplerConfig) -> dict[int, np.ndarray]:
-    """For each goal row: the non-arrival starts the sampler may draw (``draw_spec``'s range) whose
-    window is a decision the instruction settles. The context is straight (heading change
-    <= PAST_STRAIGHT_DEG), the horizon turns (>= FUTURE_TURN_DEG between the current and the last
-    future pose), and the goal's position lies in the view (bearing <= GOAL_VIEW_DEG, distance <=
-    GOAL_VIEW_M; occlusion is not known from poses) of at least one context frame: close to the
-    corner the goal has usually left a 120 degree view, and only the earlier frames show it. Uniform starts
-    rarely land on such windows (4% of the embedded benchmark's), so a policy can learn to ignore
-    the instruction at the turns it matters for; ``train.decision_share`` draws from them more often
-    (docs/research/grounding.md).
-    Goals without such a window are absent from the result.
-    """
-    t, h = cfg.context, cfg.pred
-    out: dict[int, np.ndarray] = {}
-    loaded = -1  # goals come grouped by trajectory: each trajectory's poses are read once
-    for g in np.asarray(goal_indices, dtype=np.int64).reshape(-1):
-        traj, t_g = int(store.goal_traj[g]), int(store.goal_t[g])
-        if traj != loaded:
-            poses, loaded = store.poses_1hz(traj), traj
-            yaw = headings(poses)
-        lo, hi = max(t_g - cfg.search_upper, t), t_g - cfg.search_lower
-        if lo > hi:
-            continue
-        start = np.arange(lo, hi + 1, dtype=np.int64) - t
-        cur = start + t - 1
-        past = np.abs(np.rad2deg(yaw[cur] - yaw[start]))
-        turn = np.abs(np.rad2deg(yaw[cur + h] - yaw[cur]))
-        frames = start[:, None] + np.arange(t)  # (n, t) every context frame of each window
-        rot = quat_to_matrix(poses[frames, 3:7])  # (n, t, 3, 3) camera-to-world
-        rel = np.einsum("ntji,ntj->nti", rot, poses[t_g, :3] - poses[frames, :3])[..., [0, 2]]  # goal, camera [x, z]
-        bearing = np.rad2deg(np.abs(np.arctan2(rel[..., 0], rel[..., 1])))
-        in_view = (rel[..., 1] > 0.5) & (bearing <= GOAL_VIEW_DEG) & (np.hypot(rel[..., 0], rel[..., 1]) <= GOAL_VIEW_M)
-        keep = (past <= PAST_STRAIGHT_DEG) & (turn >= FUTURE_TURN_DEG) & in_view.any(1)
-        if keep.any():
-            out[int(g)] = start[keep]
-    return out

@@ -195,7 +195,7 @@ class PolicyDriver:
         self.text = text_feature
         self.nav.set_goal(text_feature)
         self.image_size = image_size
-        # the features of the context the policy saw at the last step (recorded by sim.dagger)
+        # the features of the context the policy saw at the last step (recorded by urbannav dagger)
         self.context: collections.deque = collections.deque(maxlen=policy.cfg.sampler.context)
 
     def warm_up(self, features: list[np.ndarray], odometry: list, pixels: list) -> None:

@@ -220,7 +220,7 @@ def run_episode(ep: Episode, method: str, driver: PolicyDriver | OracleDriver, e
                 sim: SimConfig, seed: int, on_step: Callable | None = None) -> EpisodeResult:
     """Drive ``driver`` through ``ep``; observation noise from ``(seed, episode id)``, so every
     method sees the same noise sequence at the same step. ``on_step(xz, psi, clock, driver)`` is
-    called after each policy decision that does not stop (``sim.dagger`` records the states)."""
+    called after each policy decision that does not stop (``urbannav dagger`` records the states)."""
     c = city(synth_cfg, ep.split, ep.city_index)
     rng = np.random.default_rng(np.random.SeedSequence([seed, *map(ord, ep.episode_id)]))
     noise = feature_noise(synth_cfg.feature_noise, ep, sim)

@@ -20,8 +20,7 @@ import jax
 import numpy as np
 
 from urbannav_jax.config import Config, profile_window
-from urbannav_jax.data import pipeline
-from urbannav_jax.data.recorded import RecordedSamples
+from urbannav_jax.data import extensions, pipeline
 from urbannav_jax.data.store import FeatureStore
 from urbannav_jax.evaluation import scoring
 from urbannav_jax.evaluation.predictions import policy_predictor
@@ -64,7 +63,7 @@ class Datasets:
     train_trajectories: np.ndarray
     val_trajectories: np.ndarray
     eval_stores: scoring.EvalStores
-    recorded: RecordedSamples | None = None  # train.dagger_samples
+    extensions: list = dataclasses.field(default_factory=list)  # the projects' (data/extensions.py)
 
 
 def open_datasets(cfg: Config) -> Datasets:
@@ -75,17 +74,14 @@ def open_datasets(cfg: Config) -> Datasets:
         train, val_fraction=cfg.data.val_fraction, seed=cfg.data.val_seed,
         max_train_trajectories=cfg.data.max_train_trajectories,
     )
-    recorded = None
-    if cfg.train.dagger_samples:
-        synth = dataclasses.asdict(cfg.synth) if cfg.data.dataset == "urbannav_synth" else None
-        recorded = RecordedSamples.open(cfg.train.dagger_samples, train, cfg.sampler, synth)
-    return Datasets(train, train_traj, val_traj, scoring.open_eval_stores(cfg), recorded)
+    return Datasets(train, train_traj, val_traj, scoring.open_eval_stores(cfg),
+                    extensions.stream_extensions(cfg, train))
 
 
 def sampling_kwargs(cfg: Config, data: Datasets) -> dict:
-    """``train_dataset``'s arguments that reweight or extend the training samples."""
-    return {"decision_share": cfg.train.decision_share, "recorded": data.recorded,
-            "recorded_share": cfg.train.dagger_share}
+    """``train_dataset``'s arguments that reweight or extend the training samples: the installed
+    projects' stream extensions under this config (opened and checked with the data)."""
+    return {"extensions": data.extensions}
 
 
 def data_seed(cfg: Config) -> int:

@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from urbannav_jax.data.sampling import FUTURE_TURN_DEG, PAST_STRAIGHT_DEG
 from urbannav_jax.errors import ArgumentParser
+from urbannav_jax.projects.grounding.decisions import FUTURE_TURN_DEG, PAST_STRAIGHT_DEG
 from urbannav_jax.runtime import bundle
 from urbannav_jax.sim.cli import ClosedLoopError, load_policy
 from urbannav_jax.sim.world import relative_to

@@ -36,8 +36,8 @@ import numpy as np
 
 from urbannav_jax import atomic
 from urbannav_jax.data.batch import SAMPLE_FIELDS
-from urbannav_jax.data.recorded import RECORDED_SYNTH_KEYS
 from urbannav_jax.errors import ArgumentParser
+from urbannav_jax.projects.grounding.recorded import RECORDED_SYNTH_KEYS
 from urbannav_jax.sim import episodes as episodes_lib
 from urbannav_jax.sim import world
 from urbannav_jax.sim.agents import PolicyDriver, SimConfig, points_at, project_onto
@@ -164,7 +164,7 @@ def record(policy, cfg, eps: list[Episode], enc: Encoders, sim: SimConfig, seed:
 
 
 def meta_of(cfg) -> dict:
-    """What the samples depend on, checked by the training side (``data.recorded.RecordedSamples``)."""
+    """What the samples depend on, checked by the training side (``recorded.RecordedSamples``)."""
     synth = dataclasses.asdict(cfg.synth)
     return {"format": FORMAT, "synth": {k: synth[k] for k in RECORDED_SYNTH_KEYS},
             "context": cfg.sampler.context, "pred": cfg.sampler.pred}

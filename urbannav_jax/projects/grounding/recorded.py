@@ -1,37 +1,45 @@
 """Whole samples recorded elsewhere, mixed into the training stream (``train.dagger_samples``,
 ``train.dagger_share``): a policy's own closed-loop states labelled with the walkers' way
-(``sim/dagger.py`` writes them; docs/research/grounding.md). ``pipeline.train_dataset`` mixes
-them into its batches."""
+(``projects/grounding/dagger.py`` writes them; docs/research/grounding.md). They are a
+``MixedSource`` of the training stream (``data/extensions.py``)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import zipfile
 from pathlib import Path
 
-import grain
 import numpy as np
 
-from urbannav_jax.config import SamplerConfig
+from urbannav_jax.config import Config, SamplerConfig
+from urbannav_jax.data.extensions import MIXED_INDEX, MixedSource
 from urbannav_jax.data.store import FeatureStore, StoreError
 
-RECORDED_INDEX = -2  # Batch.index of a recorded sample (-1 is padding)
+RECORDED_INDEX = MIXED_INDEX  # Batch.index of a recorded sample (-1 is padding)
 # The synth keys the recorded samples' cities, features and noise depend on (not the walk counts).
 RECORDED_SYNTH_KEYS = ("seed", "train_cities", "d_v", "d_t", "city_blocks", "landmark_spacing",
                        "pedestrians_per_block", "feature_noise", "text_noise")
 
 
-class RecordedSamples(grain.sources.RandomAccessDataSource):
-    """Whole samples recorded elsewhere (a policy's own closed-loop states, ``sim.dagger``), held
-    in memory: element i = row i as a sample dict with ``index = RECORDED_INDEX``.
+class RecordedSamples(MixedSource):
+    """Whole samples recorded elsewhere (a policy's own closed-loop states, ``urbannav dagger``),
+    held in memory, taking ``share`` of the training stream's rows (``with_share``).
 
     ``open`` checks the file against the training config before any work starts: every field of
     ``batch.SAMPLE_FIELDS`` with the store's widths and the sampler's context and horizon, and, for
     the embedded benchmark, the synth config its cities and encoders came from."""
 
-    def __init__(self, path: Path, arrays: dict[str, np.ndarray]):
-        self.path, self.arrays = path, arrays
+    def __init__(self, path: Path, arrays: dict[str, np.ndarray], share: float = 0.0):
+        self.path, self.arrays, self.share = path, arrays, float(share)
+        self.where = f"train.dagger_samples={path}"
+
+    def with_share(self, share: float) -> RecordedSamples:
+        return RecordedSamples(self.path, self.arrays, share)
+
+    def rows(self, order: np.ndarray) -> dict[str, np.ndarray]:
+        return {k: v[order] for k, v in self.arrays.items()}
 
     @staticmethod
     def open(path: str | os.PathLike, store: FeatureStore, cfg: SamplerConfig, synth: dict | None) -> RecordedSamples:
@@ -75,9 +83,13 @@ class RecordedSamples(grain.sources.RandomAccessDataSource):
     def __len__(self) -> int:
         return int(self.arrays["obs"].shape[0])
 
-    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
-        return {**{k: v[i] for k, v in self.arrays.items()}, "index": np.int64(RECORDED_INDEX)}
-
     def __repr__(self) -> str:
         return f"RecordedSamples({str(self.path)!r}, samples={len(self)})"
 
+
+def recorded_samples(cfg: Config, store: FeatureStore) -> RecordedSamples | None:
+    """The stream extension of ``train.dagger_samples`` / ``train.dagger_share`` (None without them)."""
+    if not cfg.train.dagger_samples:
+        return None
+    synth = dataclasses.asdict(cfg.synth) if cfg.data.dataset == "urbannav_synth" else None
+    return RecordedSamples.open(cfg.train.dagger_samples, store, cfg.sampler, synth).with_share(cfg.train.dagger_share)
