@@ -159,8 +159,8 @@ def test_statistics_follow_the_papers_layout(dataset):
 
 def test_report_files_and_cli(dataset, capsys):
     root, cfg = dataset
-    assert flt.main([str(root), "--set", "curate.detector=json", "--set",
-                     f"curate.detector_path={cfg.detector_path}", "--out", str(root.parent / "rep")]) == 0
+    assert flt.main([str(root), "curate.detector=json", "--out", str(root.parent / "rep"),
+                     f"curate.detector_path={cfg.detector_path}"]) == 0  # overrides before and after options
     out = capsys.readouterr().out
     assert "after crowd:      6 trajectories" in out
     report = json.loads((root.parent / "rep.json").read_text())

@@ -213,7 +213,7 @@ def test_cli_writes_clips_and_rejects_bad_input_before_writing(tmp_path, capsys)
     write_tum(tmp_path / "vidH.txt", t * 30 / 6, walk(t))  # DPVO-style stamps: stream index at 5 Hz
     (tmp_path / "vidI.txt").write_text("0 0 0 0 0 0 0 1\n1 0 0 0 0 0 0\n")
     args = ["--clips", str(tmp_path / "clips"), "--time-unit", "frames", "--fps", "30", "--frame-step", "6",
-            "--set", f"curate.traj_clip_seconds={CLIP_S}"]
+            f"curate.traj_clip_seconds={CLIP_S}"]  # an override among the pose files
     with pytest.raises(tr.PoseFileError, match="vidI.txt: line 2"):
         tr.main([str(tmp_path / "vidH.txt"), str(tmp_path / "vidI.txt"), *args])
     assert not (tmp_path / "clips" / "vidH_0000" / TRAJ_DATA).exists()  # nothing written
@@ -224,7 +224,7 @@ def test_cli_writes_clips_and_rejects_bad_input_before_writing(tmp_path, capsys)
     assert tr.main([str(tmp_path / "vidH.txt"), *args, "--skip-existing"]) == 0
     assert "0 clips written, 2 kept" in capsys.readouterr().out
     with pytest.raises(tr.ConfigError, match="only curate"):
-        tr.main([str(tmp_path / "vidH.txt"), *args, "--set", "train.steps=3"])
+        tr.main([str(tmp_path / "vidH.txt"), *args, "--set", "train.steps=3"])  # the old flag, too
 
 
 def test_a_pose_file_that_fails_its_clip_check_stops_the_command_before_any_clip_changes(tmp_path):

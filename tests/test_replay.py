@@ -92,7 +92,7 @@ def test_replay_over_a_folder_of_frames_writes_pngs_movie_and_commands(small, tm
     write_frames(tmp_path / "frames", 6)
     out = tmp_path / "out"
     assert replay_main([str(small["bundle"]), "--frames", str(tmp_path / "frames"), "--instruction",
-                        "walk to the red door", *encoders(small), "--out", str(out), "--set", "max_v=0.3"]) == 0
+                        "walk to the red door", *encoders(small), "--out", str(out), "max_v=0.3"]) == 0
     pngs = sorted((out / "steps").glob("*.png"))
     assert len(pngs) == 6
     img = cv2.imread(str(pngs[-1]))
@@ -247,10 +247,10 @@ def test_an_out_that_is_not_a_replay_is_refused_before_anything_runs(small, tmp_
 
 
 @pytest.mark.parametrize("extra, message", [
-    (["--set", "max_v=[0.5"], r"--set 'max_v=\[0.5': '\[0.5' is not a YAML value"),
-    (["--set", "eps=abc"], "navigator config: eps='abc', expected a finite number > 0"),
-    (["--set", "max_v=.inf"], "navigator config: max_v=inf, expected a finite number > 0"),
-    (["--set", "waypoint_index=8"], "waypoint_index=8, but the policy predicts 8 waypoints"),
+    (["max_v=[0.5"], r"override 'max_v=\[0.5': '\[0.5' is not a YAML value"),
+    (["eps=abc"], "navigator config: eps='abc', expected a finite number > 0"),
+    (["--set", "max_v=.inf"], "navigator config: max_v=inf, expected a finite number > 0"),  # the old flag
+    (["waypoint_index=8"], "waypoint_index=8, but the policy predicts 8 waypoints"),
     (["--set", "step_length_m=-0.3"], "step_length_m=-0.3, expected a finite number >= 0"),
 ], ids=["yaml", "eps-str", "inf-speed", "waypoint-beyond", "negative-step"])
 def test_bad_navigator_settings_are_one_line_before_the_drive(small, tmp_path, extra, message):

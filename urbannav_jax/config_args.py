@@ -9,6 +9,7 @@ benchmark modules use it without importing the command-line layer above them.
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 from urbannav_jax import config as config_lib
@@ -40,3 +41,26 @@ def config_path(args: argparse.Namespace) -> Path | None:
 def load(args: argparse.Namespace, *, overrides: bool = True) -> config_lib.Config:
     """The config the parsed arguments name, with their overrides unless ``overrides=False``."""
     return config_lib.load_config(config_path(args), args.overrides if overrides else [])
+
+
+# A positional ``key=value``: a dotted name, then ``=`` (a path or URL never starts that way).
+OVERRIDE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*=")
+
+
+def add_overrides(p: argparse.ArgumentParser, example: str, what: str = "config") -> None:
+    """Positional ``key=value`` overrides, as every config-taking command reads them (parse with
+    ``parse_intermixed_args``, so that they may come before or after the options); ``--set
+    key=value`` still works, for the scripts written before."""
+    p.add_argument("overrides", nargs="*", metavar="key=value", help=f"{what} overrides, e.g. {example}")
+    p.add_argument("--set", dest="set_overrides", action="append", default=[], help=argparse.SUPPRESS)
+
+
+def overrides(args: argparse.Namespace) -> list[str]:
+    """The parsed ``key=value`` overrides, positional and ``--set`` alike, in the order given."""
+    return [*args.overrides, *args.set_overrides]
+
+
+def split_overrides(tokens: list[str]) -> tuple[list[str], list[str]]:
+    """(the other tokens, the ``key=value`` ones) of a variadic positional, for a command whose
+    positionals are themselves a list (``urbannav import-poses FILE ... curate.key=value``)."""
+    return [t for t in tokens if not OVERRIDE.match(t)], [t for t in tokens if OVERRIDE.match(t)]

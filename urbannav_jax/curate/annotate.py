@@ -40,7 +40,7 @@ is done; ``<data>/.curate/annotations/<id>.json`` records what was asked, kept a
 CLI::
 
     python -m urbannav_jax.curate.annotate DATA_DIR --vlm URL [--ids FILE] [--prompts DIR]
-        [--config YAML] [--set curate.KEY=VALUE] [--overwrite]
+        [--config YAML] [curate.KEY=VALUE ...] [--overwrite]
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
-from urbannav_jax import atomic
+from urbannav_jax import atomic, config_args
 from urbannav_jax.config import CurateConfig
 from urbannav_jax.curate.vlm import ReplyError, VlmClient, VlmFailure, VlmSettings, user_message
 from urbannav_jax.data.geometry import planar_relative
@@ -458,10 +458,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ids", type=Path, default=None, help="a text file of trajectory ids, one a line (default: all)")
     p.add_argument("--prompts", default=None, help="folder with landmarks.txt and instruction.txt to use instead")
     p.add_argument("--config", default=None, help="YAML config whose curate section applies")
-    p.add_argument("--set", action="append", default=[], metavar="curate.KEY=VALUE", help="override a curate key")
+    config_args.add_overrides(p, "curate.detector=onnx", "curate")
     p.add_argument("--overwrite", action="store_true", help="annotate trajectories that already have a label.json")
-    args = p.parse_args(argv)
-    cfg = load_curate_config(args.config, args.set)
+    args = p.parse_intermixed_args(argv)
+    cfg = load_curate_config(args.config, config_args.overrides(args))
     prompts = load_prompts(args.prompts or cfg.vlm_prompts_dir or None)
     ids = None
     if args.ids is not None:

@@ -24,7 +24,7 @@ Everything the run needs (videos, one pose file a video, the VLM URL, prompts, t
 checked before the first stage starts. CLI::
 
     urbannav build-dataset VIDEOS_DIR --poses POSES_DIR --vlm URL --out DATA_DIR [--config YAML]
-        [--set curate.KEY=VALUE] [--size HxW] [--min-clip-seconds S] [--prompts DIR]
+        [curate.KEY=VALUE ...] [--size HxW] [--min-clip-seconds S] [--prompts DIR]
         [--time-unit seconds|frames --fps F --frame-step N --frame-offset K]
 """
 
@@ -38,7 +38,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from urbannav_jax import atomic
+from urbannav_jax import atomic, config_args
 from urbannav_jax.config import CurateConfig
 from urbannav_jax.errors import ArgumentParser, UserError
 
@@ -261,7 +261,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--vlm", default=None, help="base URL of an OpenAI-compatible endpoint (default curate.vlm_url)")
     p.add_argument("--out", type=Path, required=True, help="the dataset folder to build")
     p.add_argument("--config", default=None, help="YAML config whose curate section applies")
-    p.add_argument("--set", action="append", default=[], metavar="curate.KEY=VALUE", help="override a curate key")
+    config_args.add_overrides(p, "curate.detector=onnx", "curate")
     p.add_argument("--size", type=_size, default=(360, 640), metavar="HxW|none", help="frame size (default 360x640)")
     p.add_argument("--min-clip-seconds", type=float, default=18.0, help="drop a last clip shorter than this")
     p.add_argument("--prompts", default=None, help="folder with landmarks.txt and instruction.txt to use instead")
@@ -269,8 +269,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--fps", type=float, default=0.0, help="frames a second of the stamps (--time-unit frames)")
     p.add_argument("--frame-step", type=int, default=1)
     p.add_argument("--frame-offset", type=int, default=0)
-    args = p.parse_args(argv)
-    cfg = load_curate_config(args.config, args.set)
+    args = p.parse_intermixed_args(argv)
+    cfg = load_curate_config(args.config, config_args.overrides(args))
     options = BuildOptions(args.videos_dir, args.poses, args.out, args.vlm, args.size, args.min_clip_seconds,
                            args.time_unit, args.fps, args.frame_step, args.frame_offset, args.prompts)
     result = build_dataset(options, cfg)

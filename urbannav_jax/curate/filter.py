@@ -33,7 +33,7 @@ Hours are pose rows / ``traj_rate_hz``.
 
 CLI::
 
-    urbannav filter-report DATA_DIR [--out PREFIX] [--ids FILE] [--config YAML] [--set curate.KEY=VALUE] [--quiet]
+    urbannav filter-report DATA_DIR [--out PREFIX] [--ids FILE] [--config YAML] [curate.KEY=VALUE ...] [--quiet]
 
 writes ``PREFIX.json`` and ``PREFIX.md`` (default ``DATA_DIR/filter_report``) atomically.
 """
@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from urbannav_jax import atomic
+from urbannav_jax import atomic, config_args
 from urbannav_jax.config import CurateConfig
 from urbannav_jax.data.geometry import quat_to_matrix
 from urbannav_jax.errors import ArgumentParser, UserError
@@ -383,12 +383,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="report prefix (default DATA_DIR/filter_report)")
     p.add_argument("--ids", type=Path, default=None, help="a text file of trajectory ids, one a line (default: all)")
     p.add_argument("--config", default=None, help="YAML config whose curate section applies")
-    p.add_argument("--set", action="append", default=[], metavar="curate.KEY=VALUE", help="override a curate key")
+    config_args.add_overrides(p, "curate.detector=onnx", "curate")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    args = p.parse_args(argv)
+    args = p.parse_intermixed_args(argv)
     if not args.data_dir.is_dir():
         raise FilterError(f"{args.data_dir}: data folder is not a directory")
-    cfg = load_curate_config(args.config, args.set)
+    cfg = load_curate_config(args.config, config_args.overrides(args))
     ids = None
     if args.ids is not None:
         if not args.ids.is_file():

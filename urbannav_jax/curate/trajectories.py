@@ -35,6 +35,7 @@ expressed relative to its first pose, ``inverse(T_first) @ T``, so its first row
 
 from __future__ import annotations
 
+import argparse
 import csv
 import io
 import math
@@ -47,7 +48,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
-from urbannav_jax import atomic
+from urbannav_jax import atomic, config_args
 from urbannav_jax.config import ConfigError, CurateConfig, load_config
 from urbannav_jax.data.geometry import quat_to_matrix
 from urbannav_jax.errors import ArgumentParser, UserError
@@ -546,7 +547,9 @@ def main(argv: list[str] | None = None) -> int:
         prog="urbannav import-poses",
         description="Visual-odometry poses (TUM, COLMAP images.txt, CSV) -> traj_data.txt at 5 Hz in each clip "
                     "folder, relative to the clip's first pose.")
-    p.add_argument("poses", nargs="+", type=Path, help="pose files; each covers the video named by its stem")
+    p.add_argument("poses", nargs="+", metavar="FILE|key=value",
+                   help="pose files, each covering the video named by its stem; curate.key=value tokens among "
+                        "them are config overrides")
     p.add_argument("--clips", type=Path, required=True, help="the folder of clip folders official/video.py wrote")
     who = p.add_mutually_exclusive_group()
     who.add_argument("--video", help="video id of the (single) pose file (default: its stem)")
@@ -561,14 +564,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="decoded frame of frame number 0 (DPVO on a video: skip + stride - 1)")
     p.add_argument("--skip-existing", action="store_true", help="keep clips that already have traj_data.txt")
     p.add_argument("--config", default=None, help="YAML config whose curate section applies")
-    p.add_argument("--set", action="append", default=[], metavar="curate.KEY=VALUE", help="override a curate key")
-    args = p.parse_args(argv)
+    p.add_argument("--set", dest="set_overrides", action="append", default=[], help=argparse.SUPPRESS)
+    args = p.parse_intermixed_args(argv)
+    poses, overrides = config_args.split_overrides(args.poses)
+    args.poses = [Path(x) for x in poses]
+    if not args.poses:
+        raise PoseFileError("expected at least one pose file")
     if len(args.poses) > 1 and (args.video or args.clip):
         raise PoseFileError("--video / --clip name one pose file's video or clip: pass one file with them")
     if args.frame_step < 1 or args.frame_offset < 0:
         raise PoseFileError(f"--frame-step {args.frame_step} / --frame-offset {args.frame_offset}: "
                             "expected >= 1 / >= 0")
-    cfg = load_curate_config(args.config, args.set)
+    cfg = load_curate_config(args.config, [*overrides, *args.set_overrides])
     clock = FrameClock(args.time_unit, args.fps, args.frame_step, args.frame_offset)
     # Every file parsed, placed on its clock and checked against its clips first: a bad one fails
     # before any clip is written.

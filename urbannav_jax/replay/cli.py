@@ -10,7 +10,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from urbannav_jax import atomic
+from urbannav_jax import atomic, config_args
 from urbannav_jax import config as config_lib
 from urbannav_jax.errors import ArgumentParser, UserError
 from urbannav_jax.replay import features as features_lib
@@ -48,8 +48,7 @@ def build_parser(prog: str = "urbannav replay") -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--backend", default="jax", choices=("jax", "onnx"))
     p.add_argument("--config", type=Path, help="navigator config YAML (NavigatorConfig keys)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="navigator config override, repeatable (e.g. --set max_v=0.5)")
+    config_args.add_overrides(p, "max_v=0.5", "navigator config")
     p.add_argument("--vision-encoder", type=Path, help="DINOv2 checkpoint dir, when the bundle has no image encoder")
     p.add_argument("--text-encoder", type=Path, help="CLIP text checkpoint dir, when the bundle has no text encoder")
     p.add_argument("--image-topic", help="with --bag: the image topic (default: the bag's only image topic)")
@@ -72,10 +71,10 @@ def navigator_config(path: Path | None, overrides: list[str], forced: dict | Non
     for item in overrides:
         key, sep, raw = item.partition("=")
         if not sep or not key:
-            raise ReplayError(f"--set {item!r}: expected KEY=VALUE")
-        values[key.strip()] = config_lib.yaml_value(raw, f"--set {item!r}")
+            raise ReplayError(f"override {item!r}: expected KEY=VALUE")
+        values[key.strip()] = config_lib.yaml_value(raw, f"override {item!r}")
     values.update(forced or {})
-    return NavigatorConfig.from_dict(values, source=str(path) if path else "--set")
+    return NavigatorConfig.from_dict(values, source=str(path) if path else "overrides")
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -137,7 +136,7 @@ def _instruction(args, policy, d_t: int, store, goal) -> tuple[object, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_intermixed_args(argv)
     _check(args)
     from urbannav_jax import runtime
     from urbannav_jax.replay import bags
@@ -159,12 +158,12 @@ def main(argv: list[str] | None = None) -> int:
                               f"takes {d_v}/{d_t}-d")
         goal = sources.stored_goal(store, args.trajectory, args.goal)
         # the recording fixes time, scale and poses: 1 Hz frames, the walk's step, its true poses
-        cfg = navigator_config(args.config, args.overrides,
+        cfg = navigator_config(args.config, config_args.overrides(args),
                                {"dt_s": 1.0, "step_length_m": goal.step_length_m, "poses": "odometry"})
         pred = int(policy.spec.outputs[0].shape[1])
         drive = sources.store_drive(store, goal, pred, args.start, None, image_size)
     else:
-        cfg = navigator_config(args.config, args.overrides)
+        cfg = navigator_config(args.config, config_args.overrides(args))
         if args.bag is not None:
             drive, _, ros2 = sources.bag_drive(args.bag, args.image_topic, args.stride)
             bag_name = "cmd_vel" if ros2 else "cmd_vel.bag"
