@@ -9,7 +9,7 @@ from collections import deque
 import numpy as np
 import pytest
 
-from urbannav_jax.config import SynthConfig
+from urbannav_jax.config import SimConfig, SynthConfig
 from urbannav_jax.runtime.controller import Command, Pose2D, integrate
 from urbannav_jax.sim import episodes as E
 from urbannav_jax.sim import world
@@ -19,7 +19,6 @@ from urbannav_jax.sim.agents import (
     OracleDriver,
     PathMemory,
     PolicyDriver,
-    SimConfig,
     steps_after_arrival,
 )
 from urbannav_jax.sim.cli import ClosedLoopError, main
@@ -331,6 +330,22 @@ def test_options_are_checked_before_any_policy_loads(tmp_path):
     with pytest.raises(ClosedLoopError, match=r"^--mode-memory nan: expected a number in \[0, 1\)$"):
         main([missing, "--mode-memory", "nan"])
     assert (tmp_path / "afile").read_text() == "keep"
+
+
+def test_sim_overrides_then_the_flags_set_the_closed_loops_constants(tmp_path):
+    from urbannav_jax.config import ConfigError
+    from urbannav_jax.sim.cli import _parser, sim_config
+
+    args = _parser().parse_intermixed_args(["run", "sim.max_v=1.1", "--arrival-steps", "3", "sim.arrival_steps=5"])
+    sim = sim_config(args, [])
+    assert (sim.max_v, sim.arrival_steps, sim.substeps) == (1.1, 3, SimConfig().substeps)  # the flag wins
+    missing = str(tmp_path / "no_run")  # never read: the overrides are checked first
+    with pytest.raises(ConfigError, match=r"^override 'sim.max_v=-1': sim.max_v=-1.0: expected > 0$"):
+        main([missing, "sim.max_v=-1"])
+    with pytest.raises(ClosedLoopError, match="override 'train.steps=3': only sim.\\* keys apply here"):
+        main([missing, "--compare", "other_run", "train.steps=3"])
+    with pytest.raises(ConfigError, match="sim.facing_deg=200.0: expected in \\(0, 180\\] degrees"):
+        SimConfig(facing_deg=200.0)  # built in code, checked all the same
 
 
 class _ConstantArrival:

@@ -31,7 +31,7 @@ ORACLE = "oracle"
 
 
 def _key(plan: Plan, episodes: int, params_sha256: str | None) -> dict[str, Any]:
-    from urbannav_jax.sim.agents import SimConfig
+    from urbannav_jax.config import SimConfig
 
     # "scored": what a cached result holds; results cached before the route turns and the approach
     # decisions were scored are driven again
@@ -77,8 +77,8 @@ def methods_to_drive(plan: Plan, jobs: list[Job]) -> list[Job]:
 
 def run(plan: Plan, jobs: list[Job], episodes: int) -> dict[str, Any]:
     """Drive (or read from the cache) every method; write the tables. Returns paths, tables, a note."""
+    from urbannav_jax.config import SimConfig
     from urbannav_jax.sim import episodes as episodes_lib
-    from urbannav_jax.sim.agents import SimConfig
     from urbannav_jax.sim.cli import Method, drive_on_steps, evaluate, load_policy
     from urbannav_jax.sim.scoring import breakdown, conditions_table, decisions_table
     from urbannav_jax.synth.build import Encoders

@@ -1,7 +1,8 @@
 """The one config system: typed dataclasses, YAML files, dotted ``key=value`` overrides.
 
 One module per concern: ``data`` (stores, the embedded benchmark, the sampler), ``model``,
-``training`` (losses, optimizer, loop, processes), ``evaluation``, ``curate``; ``fields`` is what a
+``training`` (losses, optimizer, loop, processes), ``evaluation``, ``curate``, ``sim`` (the
+closed loop); ``fields`` is what a
 field carries beside its default (its range rule, whether a resume may change it), ``schema`` the
 whole ``Config`` and the walks over it, ``loading`` files and overrides, ``validation`` the
 checks across fields. Everything is importable from here.
@@ -30,6 +31,7 @@ from urbannav_jax.config.loading import (
 )
 from urbannav_jax.config.model import PUBLISHED_BASELINE_WIDTH, ModelConfig, baseline_width
 from urbannav_jax.config.schema import Config, flat_items, owned_keys, resumable_keys, value_rules
+from urbannav_jax.config.sim import PEDESTRIAN_RULES, SimConfig
 from urbannav_jax.config.training import (
     CONTROLS,
     BestMetric,
@@ -45,7 +47,8 @@ from urbannav_jax.config.validation import PRECISION_DTYPES, validate
 __all__ = [
     "BASELINES", "Baseline", "BestMetric", "CONTROLS", "Config", "ConfigError", "Control", "CurateConfig",
     "DataConfig", "DistConfig", "EvalConfig", "LossConfig", "ModelConfig", "OptimConfig", "PRECISION_DTYPES",
-    "PUBLISHED_BASELINE_WIDTH", "Rule", "SamplerConfig", "SynthConfig", "TrainConfig", "baseline_width", "coerce",
+    "PEDESTRIAN_RULES", "PUBLISHED_BASELINE_WIDTH", "Rule", "SamplerConfig", "SimConfig", "SynthConfig",
+    "TrainConfig", "baseline_width", "coerce",
     "dump_yaml", "flat_items", "from_dict", "help_text", "knob", "load_config", "parse_override", "profile_window",
     "owned_keys", "resumable_keys", "to_dict", "validate", "value_rules", "yaml_value",
 ]

@@ -104,7 +104,10 @@ def _apply(cfg: Any, updates: dict[str, Any], source: str, prefix: str = "",
             changes[name] = coerce(value, hints[name], f"{source}: {key}")
             if sources is not None:
                 sources[key] = source
-    return dataclasses.replace(cfg, **changes)
+    try:
+        return dataclasses.replace(cfg, **changes)
+    except ConfigError as e:  # a section that checks its own ranges when built (``SimConfig``)
+        raise ConfigError(f"{source}: {e}") from None
 
 
 class _YamlLoader(yaml.SafeLoader):

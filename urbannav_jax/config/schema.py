@@ -13,6 +13,7 @@ from urbannav_jax.config.data import DataConfig, SamplerConfig, SynthConfig
 from urbannav_jax.config.evaluation import EvalConfig
 from urbannav_jax.config.fields import Rule
 from urbannav_jax.config.model import ModelConfig
+from urbannav_jax.config.sim import SimConfig
 from urbannav_jax.config.training import DistConfig, LossConfig, OptimConfig, TrainConfig
 
 
@@ -28,6 +29,7 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
     curate: CurateConfig = field(default_factory=CurateConfig)
     dist: DistConfig = field(default_factory=DistConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
 
 
 def _fields(cls) -> dict[str, dataclasses.Field]:

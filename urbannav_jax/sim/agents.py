@@ -15,13 +15,12 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
-from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from urbannav_jax.config import Config
+from urbannav_jax.config import Config, SimConfig
 from urbannav_jax.models import policy as policy_lib
 from urbannav_jax.runtime import bundle
 from urbannav_jax.runtime.bundle import PolicySpec, TensorSpec
@@ -31,53 +30,8 @@ from urbannav_jax.sim import world
 from urbannav_jax.sim.episodes import Episode
 from urbannav_jax.synth import picture
 
-PEDESTRIAN_RULES = ("at_fault", "any", "none")
 # RunPolicy's outputs beside the bundle's: every predicted path (B, K, P, 2) and its score (B, K)
 MODES, MODE_PROBS = "modes", "mode_probs"
-
-
-@dataclass(frozen=True)
-class SimConfig:
-    """Every constant of the closed loop (see the module docstrings for why these values)."""
-
-    obs_hz: float = 1.0  # the benchmark's frame rate: one observation and one policy call per second
-    substeps: int = 10  # unicycle integration / collision checks per observation period
-    step_length_m: float = 1.3  # metres per waypoint step unit (the walkers' mean 1 Hz step)
-    max_v: float = 1.4  # m/s, about the walkers' mean speed (1.2-1.5 m/s)
-    max_w: float = 0.8  # rad/s
-    waypoint_index: int = 1
-    arrival_threshold: float = 0.5
-    arrival_steps: int = 2  # consecutive 1 Hz steps above the threshold before stopping
-    success_radius_m: float = 6.0  # the benchmark's goal radius
-    facing_deg: float = 60.0  # the landmark within this bearing of the view axis (the camera's half FoV)
-    body_radius_m: float = 0.25  # the agent's and every pedestrian's
-    time_factor: float = 2.0  # time limit = time_factor * shortest / step_length + time_slack_s
-    time_slack_s: float = 15.0
-    night_feature_noise: float = 0.5  # observation noise std at night (the benchmark's is 0.1)
-    oracle_stop_before_m: float = 3.0  # the oracle stops this far before the point abreast the goal
-    # After the Navigator's arrival rule fires, drive on to the label's goal frame before stopping:
-    # an "arrived" training sample's current frame is pred + 1 frames before its goal frame, and the
-    # rule fires arrival_steps - 1 frames after the first arrived one (``PolicyDriver.horizon``).
-    finish_horizon: bool = True
-    # Which pedestrian contacts end an episode. The city's pedestrians replay fixed paths and never
-    # make way, as real ones do for a robot, so by default only contacts the agent is at fault for
-    # count (it is moving and the pedestrian is in front of it, as "at-fault" collisions are scored
-    # against non-reactive agents in driving benchmarks): "at_fault", "any" or "none" (drawn and
-    # seen, never a collision).
-    pedestrian_collisions: str = "at_fault"
-    at_fault_speed: float = 0.1  # m/s: below this the agent is standing, and a contact is not its fault
-    # A policy with several predicted paths (model.waypoint_modes > 1) follows the best-scored one of
-    # each step (0, as it was trained and as the bundle exports it), or the best of its path scores
-    # filtered over the steps with this much memory (``PathMemory``): at a corner the scores of the
-    # turning and the straight path are close, and the per-step choice flips between them.
-    mode_memory: float = 0.0
-
-    def __post_init__(self):
-        if not 0.0 <= self.mode_memory < 1.0:
-            raise ValueError(f"mode_memory={self.mode_memory!r}: expected a number in [0, 1)")
-        if self.pedestrian_collisions not in PEDESTRIAN_RULES:
-            raise ValueError(f"pedestrian_collisions={self.pedestrian_collisions!r}: expected one of "
-                             f"{', '.join(PEDESTRIAN_RULES)}")
 
 
 # ----------------------------------------------------------------------------- the run's policy

@@ -17,8 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from urbannav_jax.config import SimConfig
 from urbannav_jax.runtime import bundle
-from urbannav_jax.sim.agents import SimConfig, steps_after_arrival
+from urbannav_jax.sim.agents import steps_after_arrival
 from urbannav_jax.sim.world import relative_to
 from urbannav_jax.synth.build import Encoders, split_trajectory
 

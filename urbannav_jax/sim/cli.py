@@ -2,6 +2,7 @@
 
     urbannav closed-loop runs/urbannav_small --compare runs/urbannav_small_text_blind \
         --episodes 12 --split seen unseen --out runs/urbannav_small/closed_loop
+    urbannav closed-loop runs/urbannav_small sim.max_v=1.2 sim.pedestrian_collisions=none
 
 Writes into ``--out`` (default ``RUN_DIR/closed_loop``): ``closed_loop.json`` (every score and
 the settings), ``conditions_<split>.{md,csv}``, ``decisions_<split>.{md,csv}``,
@@ -20,11 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from urbannav_jax import atomic
+from urbannav_jax import atomic, config_args
+from urbannav_jax import config as config_lib
+from urbannav_jax.config import PEDESTRIAN_RULES, SimConfig
 from urbannav_jax.errors import ArgumentParser, UserError
 from urbannav_jax.sim import episodes as episodes_lib
 from urbannav_jax.sim import significance
-from urbannav_jax.sim.agents import PEDESTRIAN_RULES, OracleDriver, PolicyDriver, RunPolicy, SimConfig
+from urbannav_jax.sim.agents import OracleDriver, PolicyDriver, RunPolicy
 from urbannav_jax.sim.rollout import EpisodeResult, run_episode
 from urbannav_jax.sim.scoring import breakdown, conditions_table, decisions_table, to_json
 from urbannav_jax.synth import language
@@ -118,7 +121,7 @@ def episodes_csv(eps: list, results: list[EpisodeResult]) -> str:
 def _parser() -> argparse.ArgumentParser:
     p = ArgumentParser(prog="urbannav closed-loop", description=__doc__.split("\n")[0])
     p.add_argument("run_dir", type=Path)
-    p.add_argument("--compare", type=Path, nargs="*", default=[],
+    p.add_argument("--compare", nargs="*", default=[],
                    help="more run directories (e.g. the text-blind control) driven on the same episodes")
     p.add_argument("--episodes", type=int, default=12, help="episodes per split and condition")
     p.add_argument("--split", nargs="+", default=list(episodes_lib.SPLITS), choices=episodes_lib.SPLITS)
@@ -126,19 +129,19 @@ def _parser() -> argparse.ArgumentParser:
                    choices=episodes_lib.CONDITIONS)
     p.add_argument("--no-oracle", action="store_true")
     p.add_argument("--no-random-instruction", action="store_true")
-    p.add_argument("--pedestrian-collisions", choices=PEDESTRIAN_RULES, default=SimConfig.pedestrian_collisions,
+    p.add_argument("--pedestrian-collisions", choices=PEDESTRIAN_RULES, default=None,
                    help="which pedestrian contacts end an episode: the ones the agent drives into (at_fault, "
                         "the default: the city's pedestrians never make way), any, or none (pedestrians are "
                         "seen but never collide)")
-    p.add_argument("--arrival-threshold", type=float, default=SimConfig.arrival_threshold,
+    p.add_argument("--arrival-threshold", type=float, default=None,
                    help="the Navigator's arrival probability above which a step counts as arrived "
                         f"(default {SimConfig.arrival_threshold})")
-    p.add_argument("--arrival-steps", type=int, default=SimConfig.arrival_steps,
+    p.add_argument("--arrival-steps", type=int, default=None,
                    help=f"consecutive arrived steps before the agent stops (default {SimConfig.arrival_steps})")
     p.add_argument("--drive-on", default="auto", metavar="auto|label|N",
                    help="steps driven once the arrival rule fires: auto (default) calibrates each run on its "
                         "own training walks, label takes the label's count (pred + 2 - arrival steps)")
-    p.add_argument("--mode-memory", type=float, default=SimConfig.mode_memory,
+    p.add_argument("--mode-memory", type=float, default=None,
                    help="with several predicted paths (model.waypoint_modes > 1): 0 (default) follows each "
                         "step's best-scored path, as the policy was trained and exported; a memory in (0, 1) "
                         "follows the best of the path scores filtered over the steps")
@@ -147,6 +150,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--maps", type=int, default=None,
                    help="episodes of the run's own policy drawn as maps/<episode>.png (default: all; 0: none)")
     p.add_argument("--out", type=Path, default=None)
+    config_args.add_overrides(p, "sim.max_v=1.2", "closed-loop (sim.*)")
     return p
 
 
@@ -154,13 +158,13 @@ def _check_args(args) -> Path:
     """Every option checked before any work; returns the output directory."""
     if args.episodes < 1:
         raise ClosedLoopError(f"--episodes {args.episodes}: expected an integer >= 1")
-    if not 0.0 <= args.arrival_threshold < 1.0:
+    if args.arrival_threshold is not None and not 0.0 <= args.arrival_threshold < 1.0:
         raise ClosedLoopError(f"--arrival-threshold {args.arrival_threshold}: expected a probability in [0, 1)")
-    if args.arrival_steps < 1:
+    if args.arrival_steps is not None and args.arrival_steps < 1:
         raise ClosedLoopError(f"--arrival-steps {args.arrival_steps}: expected an integer >= 1")
     if args.drive_on not in ("auto", "label") and not (args.drive_on.isdigit() and int(args.drive_on) >= 0):
         raise ClosedLoopError(f"--drive-on {args.drive_on}: expected auto, label or an integer >= 0")
-    if not 0.0 <= args.mode_memory < 1.0:
+    if args.mode_memory is not None and not 0.0 <= args.mode_memory < 1.0:
         raise ClosedLoopError(f"--mode-memory {args.mode_memory}: expected a number in [0, 1)")
     if args.video < 0:
         raise ClosedLoopError(f"--video {args.video}: expected a number of episodes >= 0")
@@ -189,9 +193,24 @@ def _calibrate(methods: list[Method], how: str, enc: Encoders, sim: SimConfig) -
     return drive_on
 
 
+def sim_config(args: argparse.Namespace, extra: list[str]) -> SimConfig:
+    """The closed loop's constants: the defaults, then the ``sim.key=value`` overrides, then the flags given."""
+    overrides = [*config_args.overrides(args), *extra]
+    for text in overrides:
+        if not text.startswith("sim."):
+            raise ClosedLoopError(f"override {text!r}: only sim.* keys apply here")
+    flags = {"pedestrian_collisions": args.pedestrian_collisions, "arrival_threshold": args.arrival_threshold,
+             "arrival_steps": args.arrival_steps, "mode_memory": args.mode_memory}
+    sim = config_lib.load_config(None, overrides).sim
+    return dataclasses.replace(sim, **{k: v for k, v in flags.items() if v is not None})
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    args = _parser().parse_intermixed_args(argv)
+    compare, extra = config_args.split_overrides(args.compare)  # an override after --compare's paths
+    args.compare = [Path(c) for c in compare]
     out = _check_args(args)
+    sim = sim_config(args, extra)
     policy, cfg = load_policy(args.run_dir)
     others = [(path, *load_policy(path)) for path in args.compare]
     for path, _, c in others:
@@ -205,8 +224,6 @@ def main(argv: list[str] | None = None) -> int:
     methods += [Method(c.train.name or path.name, p) for path, p, c in others]
     if not args.no_oracle:
         methods.append(Method("oracle", None))
-    sim = SimConfig(pedestrian_collisions=args.pedestrian_collisions, arrival_threshold=args.arrival_threshold,
-                    arrival_steps=args.arrival_steps, mode_memory=args.mode_memory)
     t0 = time.perf_counter()
     enc = Encoders.of(cfg.synth)
     drive_on = _calibrate(methods, args.drive_on, enc, sim)

@@ -13,8 +13,7 @@ Importing this package registers its stream extensions (the ``urbannav_jax.proje
 """
 
 from urbannav_jax.data.extensions import register_stream_extension
-from urbannav_jax.projects.grounding.decisions import decision_windows
-from urbannav_jax.projects.grounding.recorded import recorded_samples
+from urbannav_jax.projects.grounding import decisions, recorded
 
-register_stream_extension("grounding.decisions", decision_windows)
-register_stream_extension("grounding.recorded", recorded_samples)
+register_stream_extension("grounding.decisions", decisions.start_rule)
+register_stream_extension("grounding.recorded", recorded.mixed_source)

@@ -35,12 +35,13 @@ from pathlib import Path
 import numpy as np
 
 from urbannav_jax import atomic
+from urbannav_jax.config import SimConfig
 from urbannav_jax.data.batch import SAMPLE_FIELDS
 from urbannav_jax.errors import ArgumentParser
 from urbannav_jax.projects.grounding.recorded import RECORDED_SYNTH_KEYS
 from urbannav_jax.sim import episodes as episodes_lib
 from urbannav_jax.sim import world
-from urbannav_jax.sim.agents import PolicyDriver, SimConfig, points_at, project_onto
+from urbannav_jax.sim.agents import PolicyDriver, points_at, project_onto
 from urbannav_jax.sim.episodes import Episode
 from urbannav_jax.sim.rollout import feature_noise, run_episode, turn_vertices, warm_up_poses
 from urbannav_jax.synth import walks

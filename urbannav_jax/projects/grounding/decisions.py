@@ -81,7 +81,7 @@ class DecisionWindows(StartRule):
         return spec
 
 
-def decision_windows(cfg: Config, store: FeatureStore) -> DecisionWindows | None:
+def start_rule(cfg: Config, store: FeatureStore) -> DecisionWindows | None:
     """The stream extension of ``train.decision_share`` (None at 0, the authors' sampler)."""
     if cfg.train.decision_share <= 0:
         return None

@@ -87,7 +87,7 @@ class RecordedSamples(MixedSource):
         return f"RecordedSamples({str(self.path)!r}, samples={len(self)})"
 
 
-def recorded_samples(cfg: Config, store: FeatureStore) -> RecordedSamples | None:
+def mixed_source(cfg: Config, store: FeatureStore) -> RecordedSamples | None:
     """The stream extension of ``train.dagger_samples`` / ``train.dagger_share`` (None without them)."""
     if not cfg.train.dagger_samples:
         return None
