@@ -164,42 +164,9 @@ class StoreWriter:
         if traj_id in self._traj_ids:
             raise StoreError(f"{where}: added twice")
 
-        poses = _as_float_array(poses, 2, where, "poses")
-        if poses.shape[1] != 7:
-            raise StoreError(f"{where}: poses must have shape (P, 7) [x y z qx qy qz qw], got {poses.shape}")
-        poses = poses.astype(np.float32)
-        if np.isinf(poses).any():  # as the official layout's check: NaN = a lost pose, inf = a fault
-            r, c = (int(v[0]) for v in np.nonzero(np.isinf(poses)))
-            raise StoreError(f"{where}: poses row {r} column {c} is infinite (NaN marks a lost pose; "
-                             "inf is not allowed)")
-        sub = poses[:: self.pose_stride]
-        n1 = valid_prefix_len(sub)
-        qnorm = np.linalg.norm(sub[:n1, 3:], axis=1)
-        if n1 and qnorm.min() < 1e-6:
-            r = int(np.argmin(qnorm)) * self.pose_stride
-            raise StoreError(f"{where}: poses row {r} has a zero quaternion (columns qx qy qz qw)")
-
-        visual = _as_float_array(visual, 2, where, "visual")
-        n_frames = visual.shape[0]
-        if visual.shape[1] != self.d_v or n_frames == 0:
-            raise StoreError(f"{where}: visual must have shape (F >= 1, d_v={self.d_v}), got {visual.shape}")
-        if frame_valid is None:
-            valid = np.ones(n_frames, dtype=bool)
-        else:
-            fv = np.asarray(frame_valid)
-            if fv.shape != (n_frames,) or not np.isin(fv, (0, 1)).all():
-                raise StoreError(f"{where}: frame_valid must be (F={n_frames},) of 0/1, got shape "
-                                 f"{fv.shape} values {np.unique(fv)[:5]}")
-            valid = fv.astype(bool)
-        if not valid.any():
-            raise StoreError(f"{where}: frame_valid marks every frame missing (skip this trajectory)")
-        with np.errstate(over="ignore", invalid="ignore"):  # checked right below
-            visual16 = np.where(valid[:, None], visual, 0).astype(np.float16)
-        if not np.isfinite(visual16).all():
-            r = int(np.argmax(~np.isfinite(visual16).all(axis=1)))
-            raise StoreError(f"{where}: visual row {r} is not finite in float16 "
-                             f"(|value| > 65504 or NaN); mark it frame_valid=0 or rescale")
-
+        poses, sub, n1 = self._check_poses(poses, where)
+        visual16, valid = self._check_visual(visual, frame_valid, where)
+        n_frames = visual16.shape[0]
         tg, ti, td, tb = self._parse_targets(targets, n_frames, where)
         pixels = self._check_frames(frames, n_frames, valid, where)
 
@@ -225,6 +192,48 @@ class StoreWriter:
         self._targets["target_distance"].append(td)
         self._targets["target_bbox"].append(tb)
         return idx
+
+    def _check_poses(self, poses, where: str) -> tuple[np.ndarray, np.ndarray, int]:
+        """(the float32 5 Hz poses, their 1 Hz rows, the usable 1 Hz length before the first NaN)."""
+        poses = _as_float_array(poses, 2, where, "poses")
+        if poses.shape[1] != 7:
+            raise StoreError(f"{where}: poses must have shape (P, 7) [x y z qx qy qz qw], got {poses.shape}")
+        poses = poses.astype(np.float32)
+        if np.isinf(poses).any():  # as the official layout's check: NaN = a lost pose, inf = a fault
+            r, c = (int(v[0]) for v in np.nonzero(np.isinf(poses)))
+            raise StoreError(f"{where}: poses row {r} column {c} is infinite (NaN marks a lost pose; "
+                             "inf is not allowed)")
+        sub = poses[:: self.pose_stride]
+        n1 = valid_prefix_len(sub)
+        qnorm = np.linalg.norm(sub[:n1, 3:], axis=1)
+        if n1 and qnorm.min() < 1e-6:
+            r = int(np.argmin(qnorm)) * self.pose_stride
+            raise StoreError(f"{where}: poses row {r} has a zero quaternion (columns qx qy qz qw)")
+        return poses, sub, n1
+
+    def _check_visual(self, visual, frame_valid, where: str) -> tuple[np.ndarray, np.ndarray]:
+        """(the float16 features, missing frames zeroed; the (F,) bool valid mask)."""
+        visual = _as_float_array(visual, 2, where, "visual")
+        n_frames = visual.shape[0]
+        if visual.shape[1] != self.d_v or n_frames == 0:
+            raise StoreError(f"{where}: visual must have shape (F >= 1, d_v={self.d_v}), got {visual.shape}")
+        if frame_valid is None:
+            valid = np.ones(n_frames, dtype=bool)
+        else:
+            fv = np.asarray(frame_valid)
+            if fv.shape != (n_frames,) or not np.isin(fv, (0, 1)).all():
+                raise StoreError(f"{where}: frame_valid must be (F={n_frames},) of 0/1, got shape "
+                                 f"{fv.shape} values {np.unique(fv)[:5]}")
+            valid = fv.astype(bool)
+        if not valid.any():
+            raise StoreError(f"{where}: frame_valid marks every frame missing (skip this trajectory)")
+        with np.errstate(over="ignore", invalid="ignore"):  # checked right below
+            visual16 = np.where(valid[:, None], visual, 0).astype(np.float16)
+        if not np.isfinite(visual16).all():
+            r = int(np.argmax(~np.isfinite(visual16).all(axis=1)))
+            raise StoreError(f"{where}: visual row {r} is not finite in float16 "
+                             f"(|value| > 65504 or NaN); mark it frame_valid=0 or rescale")
+        return visual16, valid
 
     def _check_frames(self, frames, n_frames: int, valid: np.ndarray, where: str) -> np.ndarray | None:
         """The (F, S, S, 3) uint8 pixels to append (missing frames zeroed), or None."""
